@@ -1,0 +1,155 @@
+//! The exact average-reward solver.
+//!
+//! * [`solve`]: relative value iteration with the aperiodicity transform
+//!   P' = tau P + (1 - tau) I, giving the optimal gain lambda*, the bias h*, its span sp(h*),
+//!   Q*(s,a) = r(s,a) + sum P(s'|s,a) h*(s') - lambda*, and the greedy policy. One sweep costs
+//!   O(nnz). The transform leaves the gain unchanged and scales the bias by 1/tau.
+//! * [`evaluate`]: the exact gain of a fixed (deterministic or stochastic) policy, per state,
+//!   even when the policy is multichain: the chain's strongly connected components are found
+//!   (Tarjan), each closed class is solved by relative value iteration restricted to it, and
+//!   the transient states' gains are the absorption-weighted class gains, solved component by
+//!   component in reverse topological order.
+
+mod evaluate;
+
+pub use evaluate::{deterministic_weights, evaluate, evaluate_deterministic, PolicyGain};
+
+use crate::mdp::Mdp;
+
+/// Ties between Q values within this tolerance go to the lowest action id.
+pub const TIE_TOLERANCE: f64 = 1e-9;
+
+/// Options of [`solve`].
+#[derive(Clone, Copy, Debug)]
+pub struct SolveOptions {
+    /// Aperiodicity transform weight tau in (0, 1].
+    pub tau: f64,
+    /// Stop when sp(u_{n+1} - u_n) < epsilon (the gain is then known to within epsilon / 2).
+    pub epsilon: f64,
+    /// Give up after this many sweeps.
+    pub max_sweeps: usize,
+}
+
+impl Default for SolveOptions {
+    fn default() -> Self {
+        SolveOptions {
+            tau: 0.9,
+            epsilon: 1e-10,
+            max_sweeps: 10_000_000,
+        }
+    }
+}
+
+/// Errors of the solver.
+#[derive(Debug, thiserror::Error)]
+pub enum SolverError {
+    /// Value iteration did not reach the tolerance (the task may be multichain under every
+    /// optimal policy, or the tolerance too tight).
+    #[error("relative value iteration did not converge in {sweeps} sweeps (sp(u_n+1 - u_n) = {span:e}); is the task weakly communicating?")]
+    NotConverged {
+        /// Sweeps done.
+        sweeps: usize,
+        /// Last span of the value difference.
+        span: f64,
+    },
+    /// Bad options or policy.
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// The optimal solution of an average-reward MDP.
+#[derive(Clone, Debug)]
+pub struct Solution {
+    /// Optimal gain lambda*.
+    pub gain: f64,
+    /// Optimal bias h* (normalised so that its minimum is 0).
+    pub bias: Vec<f64>,
+    /// sp(h*).
+    pub span: f64,
+    /// Q*(s,a) per pair.
+    pub q: Vec<f64>,
+    /// Greedy action id per state (ties within [`TIE_TOLERANCE`] go to the lowest id).
+    pub policy: Vec<usize>,
+    /// Sweeps done.
+    pub sweeps: usize,
+}
+
+/// One sweep of u' = max_a [ r + tau P u ] + (1 - tau) u. Returns (min, max) of u' - u.
+#[inline]
+pub fn sweep(m: &Mdp, tau: f64, u: &[f64], out: &mut [f64]) -> (f64, f64) {
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for s in 0..m.n_states() {
+        let mut best = f64::NEG_INFINITY;
+        for p in m.pairs(s) {
+            let v = m.pair_reward(p) + tau * m.expect(p, u);
+            if v > best {
+                best = v;
+            }
+        }
+        let new = best + (1.0 - tau) * u[s];
+        let d = new - u[s];
+        lo = lo.min(d);
+        hi = hi.max(d);
+        out[s] = new;
+    }
+    (lo, hi)
+}
+
+/// Solve for the optimal gain, bias and greedy policy.
+pub fn solve(m: &Mdp, opts: &SolveOptions) -> Result<Solution, SolverError> {
+    if !(opts.tau > 0.0 && opts.tau <= 1.0) {
+        return Err(SolverError::Invalid(format!("tau = {} is not in (0, 1]", opts.tau)));
+    }
+    let n = m.n_states();
+    let mut u = vec![0.0; n];
+    let mut next = vec![0.0; n];
+    let reference = m.start();
+    let mut sweeps = 0;
+    let gain = loop {
+        let (lo, hi) = sweep(m, opts.tau, &u, &mut next);
+        sweeps += 1;
+        let shift = next[reference];
+        for (a, b) in u.iter_mut().zip(&next) {
+            *a = b - shift;
+        }
+        if hi - lo < opts.epsilon {
+            break 0.5 * (lo + hi);
+        }
+        if sweeps >= opts.max_sweeps {
+            return Err(SolverError::NotConverged { sweeps, span: hi - lo });
+        }
+    };
+    let min = u.iter().copied().fold(f64::INFINITY, f64::min);
+    let bias: Vec<f64> = u.iter().map(|x| opts.tau * (x - min)).collect();
+    let span = bias.iter().copied().fold(0.0, f64::max);
+    let q: Vec<f64> = (0..m.n_pairs()).map(|p| m.pair_reward(p) + m.expect(p, &bias) - gain).collect();
+    let policy = greedy(m, &q);
+    Ok(Solution {
+        gain,
+        bias,
+        span,
+        q,
+        policy,
+        sweeps,
+    })
+}
+
+/// The action with the highest value in each state (ties within [`TIE_TOLERANCE`]: lowest id).
+pub fn greedy(m: &Mdp, q: &[f64]) -> Vec<usize> {
+    pick(m, q, 1.0)
+}
+
+/// The action with the lowest value in each state (ties within [`TIE_TOLERANCE`]: lowest id).
+pub fn anti_greedy(m: &Mdp, q: &[f64]) -> Vec<usize> {
+    pick(m, q, -1.0)
+}
+
+fn pick(m: &Mdp, q: &[f64], sign: f64) -> Vec<usize> {
+    (0..m.n_states())
+        .map(|s| {
+            let best = m.pairs(s).map(|p| sign * q[p]).fold(f64::NEG_INFINITY, f64::max);
+            let p = m.pairs(s).find(|&p| sign * q[p] >= best - TIE_TOLERANCE).expect("every state has an action");
+            m.pair_action(p)
+        })
+        .collect()
+}
