@@ -65,10 +65,7 @@ pub enum PolicyKind {
 impl FromStr for PolicyKind {
     type Err = PolicyError;
     fn from_str(s: &str) -> Result<Self, PolicyError> {
-        let bad = |message: String| PolicyError::BadParameter {
-            kind: s.to_string(),
-            message,
-        };
+        let bad = |message: String| PolicyError::BadParameter { kind: s.to_string(), message };
         let seed = |v: &str| v.parse::<u64>().map_err(|_| bad(format!("seed {v:?} is not a non-negative integer")));
         let mut parts = s.splitn(2, ':');
         let head = parts.next().unwrap_or("");
@@ -144,19 +141,13 @@ impl Policy {
             }
             PolicyKind::File(path) => return Policy::load(path, m),
         };
-        Ok(Policy {
-            kind: kind.to_string(),
-            actions,
-        })
+        Ok(Policy { kind: kind.to_string(), actions })
     }
 
     /// Read a policy file and check it against the task.
     pub fn load(path: &std::path::Path, m: &Mdp) -> Result<Policy, PolicyError> {
         let shown = path.display().to_string();
-        let err = |message: String| PolicyError::File {
-            path: shown.clone(),
-            message,
-        };
+        let err = |message: String| PolicyError::File { path: shown.clone(), message };
         let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
         let v: serde_json::Value = serde_json::from_str(&text)
             .map_err(|e| err(format!("JSON syntax error at line {}, column {}: {e}", e.line(), e.column())))?;
@@ -171,10 +162,8 @@ impl Policy {
                 m.fingerprint()
             )));
         }
-        let list = v
-            .get("policy")
-            .and_then(|p| p.as_array())
-            .ok_or_else(|| err("policy: missing or not an array".into()))?;
+        let list =
+            v.get("policy").and_then(|p| p.as_array()).ok_or_else(|| err("policy: missing or not an array".into()))?;
         if list.len() != m.n_states() {
             return Err(err(format!("policy: {} entries for {} states", list.len(), m.n_states())));
         }
@@ -189,10 +178,7 @@ impl Policy {
             }
             actions.push(a);
         }
-        Ok(Policy {
-            kind: format!("file:{shown}"),
-            actions,
-        })
+        Ok(Policy { kind: format!("file:{shown}"), actions })
     }
 
     /// The policy file for this policy on task `m`.

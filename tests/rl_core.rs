@@ -8,10 +8,7 @@ use policy_advice::solver::{evaluate_deterministic, solve, SolveOptions};
 use std::collections::VecDeque;
 
 fn opts() -> SolveOptions {
-    SolveOptions {
-        epsilon: 1e-11,
-        ..SolveOptions::default()
-    }
+    SolveOptions { epsilon: 1e-11, ..SolveOptions::default() }
 }
 
 #[test]
@@ -134,7 +131,8 @@ fn policy_files_are_checked() {
     assert_eq!(back.actions, p.actions);
     let e = Policy::load(&path, &other).unwrap_err().to_string();
     assert!(e.contains("fingerprint: the policy is for task"), "{e}");
-    std::fs::write(&path, format!(r#"{{"fingerprint": "{}", "policy": [0,0,0,0,0,0,0,0,0,0,1]}}"#, m.fingerprint())).unwrap();
+    std::fs::write(&path, format!(r#"{{"fingerprint": "{}", "policy": [0,0,0,0,0,0,0,0,0,0,1]}}"#, m.fingerprint()))
+        .unwrap();
     let e = Policy::load(&path, &m).unwrap_err().to_string();
     assert!(e.ends_with("policy[10]: action 1 is not available in state 10"), "{e}");
     assert!("random:x".parse::<PolicyKind>().is_err());

@@ -88,11 +88,7 @@ impl Level {
             .map(|(i, l)| (i + 1, l.trim()))
             .filter(|(_, l)| !l.is_empty() && !l.starts_with(';'))
             .collect();
-        let err = |line: usize, message: String| DomainError::Map {
-            file: source.into(),
-            line,
-            message,
-        };
+        let err = |line: usize, message: String| DomainError::Map { file: source.into(), line, message };
         if rows.is_empty() {
             return Err(err(0, "the level is empty".into()));
         }
@@ -116,7 +112,9 @@ impl Level {
                     '<' => agents.push((x, y, -1)),
                     '>' => agents.push((x, y, 1)),
                     '.' => {}
-                    other => return Err(err(line, format!("cell {x}: unexpected character {other:?} (use # . B E < >)"))),
+                    other => {
+                        return Err(err(line, format!("cell {x}: unexpected character {other:?} (use # . B E < >)")))
+                    }
                 }
             }
         }
@@ -128,18 +126,7 @@ impl Level {
         }
         blocks.sort();
         let (x, y, dir) = agents[0];
-        Ok(Level {
-            width: width as i32,
-            bricks,
-            exit: exits[0],
-            start: Config {
-                x,
-                y,
-                dir,
-                holding: false,
-                blocks,
-            },
-        })
+        Ok(Level { width: width as i32, bricks, exit: exits[0], start: Config { x, y, dir, holding: false, blocks } })
     }
 
     /// The initial configuration.

@@ -62,11 +62,7 @@ impl GridMap {
             }
             rows.push((i + 1, cells));
         }
-        let map_err = |message: String| DomainError::Map {
-            file: source.into(),
-            line: 0,
-            message,
-        };
+        let map_err = |message: String| DomainError::Map { file: source.into(), line: 0, message };
         if rows.is_empty() {
             return Err(map_err("the map is empty".into()));
         }
@@ -91,17 +87,15 @@ impl GridMap {
         if goal.len() != 1 {
             return Err(map_err(format!("the map needs exactly one G, it has {}", goal.len())));
         }
-        Ok(GridMap {
-            width,
-            height,
-            wall,
-            start: start[0],
-            goal: goal[0],
-        })
+        Ok(GridMap { width, height, wall, start: start[0], goal: goal[0] })
     }
 
     fn free(&self, x: i64, y: i64) -> bool {
-        x >= 0 && y >= 0 && (x as usize) < self.width && (y as usize) < self.height && !self.wall[y as usize][x as usize]
+        x >= 0
+            && y >= 0
+            && (x as usize) < self.width
+            && (y as usize) < self.height
+            && !self.wall[y as usize][x as usize]
     }
 }
 

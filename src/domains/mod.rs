@@ -71,10 +71,9 @@ impl<'a> Spec<'a> {
         let (name, rest) = spec.split_once(':').unwrap_or((spec, ""));
         let mut params = Vec::new();
         for item in rest.split(',').filter(|s| !s.is_empty()) {
-            let (k, v) = item.split_once('=').ok_or_else(|| DomainError::Parameter {
-                param: item.into(),
-                message: "expected key=value".into(),
-            })?;
+            let (k, v) = item
+                .split_once('=')
+                .ok_or_else(|| DomainError::Parameter { param: item.into(), message: "expected key=value".into() })?;
             params.push((k.trim(), v.trim()));
         }
         Ok(Spec { name, params })
@@ -99,19 +98,15 @@ impl<'a> Spec<'a> {
     fn parsed<T: std::str::FromStr>(&self, key: &str, default: T) -> Result<T, DomainError> {
         match self.get(key) {
             None => Ok(default),
-            Some(v) => v.parse().map_err(|_| DomainError::Parameter {
-                param: key.into(),
-                message: format!("cannot parse {v:?}"),
-            }),
+            Some(v) => v
+                .parse()
+                .map_err(|_| DomainError::Parameter { param: key.into(), message: format!("cannot parse {v:?}") }),
         }
     }
 }
 
 fn read(path: &str) -> Result<String, DomainError> {
-    std::fs::read_to_string(path).map_err(|source| DomainError::Io {
-        path: path.into(),
-        source,
-    })
+    std::fs::read_to_string(path).map_err(|source| DomainError::Io { path: path.into(), source })
 }
 
 /// Build the task a spec names.
@@ -125,10 +120,7 @@ pub fn load(spec: &str) -> Result<Mdp, DomainError> {
             s.check_keys(&["n"])?;
             let n: usize = s.parsed("n", combination_lock::DEFAULT_N)?;
             if n == 0 {
-                return Err(DomainError::Parameter {
-                    param: "n".into(),
-                    message: "the lock needs n >= 1".into(),
-                });
+                return Err(DomainError::Parameter { param: "n".into(), message: "the lock needs n >= 1".into() });
             }
             Ok(combination_lock::build(n))
         }
@@ -136,7 +128,9 @@ pub fn load(spec: &str) -> Result<Mdp, DomainError> {
             s.check_keys(&["map", "p"])?;
             let p: f64 = s.parsed("p", grid_world::DEFAULT_P)?;
             let (map, name) = match s.get("map") {
-                None => (grid_world::GridMap::parse(grid_world::FOUR_ROOMS, "four-rooms")?, format!("grid-world:p={p}")),
+                None => {
+                    (grid_world::GridMap::parse(grid_world::FOUR_ROOMS, "four-rooms")?, format!("grid-world:p={p}"))
+                }
                 Some(path) => (grid_world::GridMap::parse(&read(path)?, path)?, format!("grid-world:map={path},p={p}")),
             };
             grid_world::build(&map, p, name)

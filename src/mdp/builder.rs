@@ -114,12 +114,7 @@ impl MdpBuilder {
                 return Err(MdpError::entry(entry, format!("reward {r} is not a finite number")));
             }
         }
-        self.transitions.entry((s, a)).or_default().push(RawTransition {
-            index,
-            next: s2,
-            prob: p,
-            reward,
-        });
+        self.transitions.entry((s, a)).or_default().push(RawTransition { index, next: s2, prob: p, reward });
         Ok(self)
     }
 
@@ -163,10 +158,7 @@ impl MdpBuilder {
         }
         let labels = match self.labels {
             Some(l) if l.len() != s_count => {
-                return Err(MdpError::entry(
-                    "labels",
-                    format!("{} labels given for {s_count} states", l.len()),
-                ))
+                return Err(MdpError::entry("labels", format!("{} labels given for {s_count} states", l.len())))
             }
             Some(l) => l,
             None => (0..s_count).map(|s| s.to_string()).collect(),
@@ -222,9 +214,7 @@ impl MdpBuilder {
                     if (r - e).abs() > 1e-9 * (1.0 + e.abs()) {
                         return Err(MdpError::entry(
                             format!("rewards[{index}]"),
-                            format!(
-                                "r({s},{a}) = {r} but its transitions' rewards have expected value {e}"
-                            ),
+                            format!("r({s},{a}) = {r} but its transitions' rewards have expected value {e}"),
                         ));
                     }
                     r
@@ -234,9 +224,7 @@ impl MdpBuilder {
             };
             raw.retain(|t| t.prob > 0.0);
             raw.sort_by(|x, y| {
-                (x.next, x.reward.unwrap_or(expected))
-                    .partial_cmp(&(y.next, y.reward.unwrap_or(expected)))
-                    .unwrap()
+                (x.next, x.reward.unwrap_or(expected)).partial_cmp(&(y.next, y.reward.unwrap_or(expected))).unwrap()
             });
             let start_len = next.len();
             for t in raw {

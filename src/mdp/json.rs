@@ -18,16 +18,7 @@ use serde_json::Value;
 use std::fmt::Write as _;
 use std::path::Path;
 
-const FIELDS: &[&str] = &[
-    "name",
-    "states",
-    "actions",
-    "start",
-    "transitions",
-    "rewards",
-    "labels",
-    "action_names",
-];
+const FIELDS: &[&str] = &["name", "states", "actions", "start", "transitions", "rewards", "labels", "action_names"];
 
 /// Parse an MDP from JSON text. `default_name` is used when the file has no `name`.
 pub fn from_json_str(text: &str, default_name: &str) -> Result<Mdp, MdpError> {
@@ -36,26 +27,16 @@ pub fn from_json_str(text: &str, default_name: &str) -> Result<Mdp, MdpError> {
         column: e.column(),
         message: e.to_string(),
     })?;
-    let obj = value
-        .as_object()
-        .ok_or_else(|| MdpError::entry("(top level)", "expected a JSON object"))?;
+    let obj = value.as_object().ok_or_else(|| MdpError::entry("(top level)", "expected a JSON object"))?;
     if let Some(k) = obj.keys().find(|k| !FIELDS.contains(&k.as_str())) {
-        return Err(MdpError::entry(
-            k.clone(),
-            format!("unknown field (expected one of {})", FIELDS.join(", ")),
-        ));
+        return Err(MdpError::entry(k.clone(), format!("unknown field (expected one of {})", FIELDS.join(", "))));
     }
     let name = match obj.get("name") {
         None => default_name.to_string(),
-        Some(v) => v
-            .as_str()
-            .ok_or_else(|| MdpError::entry("name", "expected a string"))?
-            .to_string(),
+        Some(v) => v.as_str().ok_or_else(|| MdpError::entry("name", "expected a string"))?.to_string(),
     };
     let count = |field: &str| -> Result<usize, MdpError> {
-        let v = obj
-            .get(field)
-            .ok_or_else(|| MdpError::entry(field, "missing (required)"))?;
+        let v = obj.get(field).ok_or_else(|| MdpError::entry(field, "missing (required)"))?;
         as_index(v).ok_or_else(|| MdpError::entry(field, format!("expected a non-negative integer, got {v}")))
     };
     let n_states = count("states")?;
@@ -98,10 +79,12 @@ pub fn from_json_str(text: &str, default_name: &str) -> Result<Mdp, MdpError> {
                 .as_array()
                 .filter(|a| a.len() == 3)
                 .ok_or_else(|| MdpError::entry(&entry, format!("expected [s, a, r], got {t}")))?;
-            let s = as_index(&items[0])
-                .ok_or_else(|| MdpError::entry(&entry, format!("state must be a non-negative integer, got {}", items[0])))?;
-            let a = as_index(&items[1])
-                .ok_or_else(|| MdpError::entry(&entry, format!("action must be a non-negative integer, got {}", items[1])))?;
+            let s = as_index(&items[0]).ok_or_else(|| {
+                MdpError::entry(&entry, format!("state must be a non-negative integer, got {}", items[0]))
+            })?;
+            let a = as_index(&items[1]).ok_or_else(|| {
+                MdpError::entry(&entry, format!("action must be a non-negative integer, got {}", items[1]))
+            })?;
             let r = items[2]
                 .as_f64()
                 .ok_or_else(|| MdpError::entry(&entry, format!("reward must be a number, got {}", items[2])))?;
@@ -133,10 +116,7 @@ pub fn from_json_str(text: &str, default_name: &str) -> Result<Mdp, MdpError> {
 /// Read an MDP from a JSON file; errors carry the file name.
 pub fn load(path: &Path) -> Result<Mdp, MdpError> {
     let shown = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|source| MdpError::Io {
-        path: shown.clone(),
-        source,
-    })?;
+    let text = std::fs::read_to_string(path).map_err(|source| MdpError::Io { path: shown.clone(), source })?;
     let stem = path.file_stem().map_or("mdp".into(), |s| s.to_string_lossy().into_owned());
     from_json_str(&text, &format!("mdp:{stem}")).map_err(|e| e.in_file(shown))
 }
@@ -157,13 +137,7 @@ fn string(s: &str) -> String {
 pub fn to_json_string(m: &Mdp) -> String {
     let mut out = String::new();
     let _ = writeln!(out, "{{\"name\": {},", string(m.name()));
-    let _ = writeln!(
-        out,
-        " \"states\": {}, \"actions\": {}, \"start\": {},",
-        m.n_states(),
-        m.n_actions(),
-        m.start()
-    );
+    let _ = writeln!(out, " \"states\": {}, \"actions\": {}, \"start\": {},", m.n_states(), m.n_actions(), m.start());
     out.push_str(" \"transitions\": [");
     let mut first = true;
     let mut rewards = Vec::new();
@@ -254,7 +228,9 @@ mod tests {
         .unwrap();
         assert_eq!(m.pair_reward(0), 1.0);
         assert!(m.has_transition_rewards());
-        let bad = err(r#"{"states": 2, "actions": 1, "transitions": [[0,0,1,0.25,4],[0,0,0,0.75,0],[1,0,0,1,2]], "rewards": [[0,0,3]]}"#);
+        let bad = err(
+            r#"{"states": 2, "actions": 1, "transitions": [[0,0,1,0.25,4],[0,0,0,0.75,0],[1,0,0,1,2]], "rewards": [[0,0,3]]}"#,
+        );
         assert!(bad.starts_with("rewards[0]: r(0,0) = 3 but"), "{bad}");
         let mixed = err(r#"{"states": 2, "actions": 1, "transitions": [[0,0,1,0.25,4],[0,0,0,0.75],[1,0,0,1,2]]}"#);
         assert!(mixed.starts_with("transitions[1]: state 0 action 0: transitions[0] carries a reward"), "{mixed}");

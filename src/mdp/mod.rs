@@ -62,18 +62,12 @@ pub enum MdpError {
 impl MdpError {
     /// An error about one named entry.
     pub fn entry(entry: impl Into<String>, message: impl Into<String>) -> Self {
-        MdpError::Entry {
-            entry: entry.into(),
-            message: message.into(),
-        }
+        MdpError::Entry { entry: entry.into(), message: message.into() }
     }
 
     /// Attach the file the error was found in.
     pub fn in_file(self, path: impl Into<String>) -> Self {
-        MdpError::InFile {
-            path: path.into(),
-            source: Box::new(self),
-        }
+        MdpError::InFile { path: path.into(), source: Box::new(self) }
     }
 }
 
@@ -200,10 +194,7 @@ impl Mdp {
             return None;
         }
         let range = self.pairs(s);
-        self.pair_action[range.clone()]
-            .binary_search(&(a as u32))
-            .ok()
-            .map(|i| range.start + i)
+        self.pair_action[range.clone()].binary_search(&(a as u32)).ok().map(|i| range.start + i)
     }
     /// Range of transition indices of pair `p`.
     #[inline]
@@ -232,11 +223,7 @@ impl Mdp {
     #[inline]
     pub fn expect(&self, p: usize, v: &[f64]) -> f64 {
         let r = self.transition_range(p);
-        self.next[r.clone()]
-            .iter()
-            .zip(&self.prob[r])
-            .map(|(&s2, &q)| q * v[s2 as usize])
-            .sum()
+        self.next[r.clone()].iter().zip(&self.prob[r]).map(|(&s2, &q)| q * v[s2 as usize]).sum()
     }
     /// Smallest and largest expected reward over all pairs.
     pub fn reward_range(&self) -> (f64, f64) {

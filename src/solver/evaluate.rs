@@ -58,12 +58,7 @@ impl Chain {
             offsets.push(next.len());
             reward.push(r);
         }
-        Chain {
-            offsets,
-            next,
-            prob,
-            reward,
-        }
+        Chain { offsets, next, prob, reward }
     }
 
     /// Strongly connected components in reverse topological order (Tarjan, iterative).
@@ -230,17 +225,10 @@ pub fn evaluate(m: &Mdp, weights: &[f64]) -> Result<PolicyGain, SolverError> {
             }
         }
         if !converged {
-            return Err(SolverError::NotConverged {
-                sweeps: MAX_SWEEPS,
-                span: f64::NAN,
-            });
+            return Err(SolverError::NotConverged { sweeps: MAX_SWEEPS, span: f64::NAN });
         }
     }
-    Ok(PolicyGain {
-        start: gain[m.start()],
-        per_state: gain,
-        recurrent_classes,
-    })
+    Ok(PolicyGain { start: gain[m.start()], per_state: gain, recurrent_classes })
 }
 
 /// Pair weights of a deterministic policy (action id per state), checked against the task.
@@ -254,9 +242,8 @@ pub fn deterministic_weights(m: &Mdp, policy: &[usize]) -> Result<Vec<f64>, Solv
     }
     let mut w = vec![0.0; m.n_pairs()];
     for (s, &a) in policy.iter().enumerate() {
-        let p = m
-            .pair_of(s, a)
-            .ok_or_else(|| SolverError::Invalid(format!("state {s}: action {a} is not available")))?;
+        let p =
+            m.pair_of(s, a).ok_or_else(|| SolverError::Invalid(format!("state {s}: action {a} is not available")))?;
         w[p] = 1.0;
     }
     Ok(w)

@@ -32,11 +32,7 @@ pub struct SolveOptions {
 
 impl Default for SolveOptions {
     fn default() -> Self {
-        SolveOptions {
-            tau: 0.9,
-            epsilon: 1e-10,
-            max_sweeps: 10_000_000,
-        }
+        SolveOptions { tau: 0.9, epsilon: 1e-10, max_sweeps: 10_000_000 }
     }
 }
 
@@ -124,14 +120,7 @@ pub fn solve(m: &Mdp, opts: &SolveOptions) -> Result<Solution, SolverError> {
     let span = bias.iter().copied().fold(0.0, f64::max);
     let q: Vec<f64> = (0..m.n_pairs()).map(|p| m.pair_reward(p) + m.expect(p, &bias) - gain).collect();
     let policy = greedy(m, &q);
-    Ok(Solution {
-        gain,
-        bias,
-        span,
-        q,
-        policy,
-        sweeps,
-    })
+    Ok(Solution { gain, bias, span, q, policy, sweeps })
 }
 
 /// The action with the highest value in each state (ties within [`TIE_TOLERANCE`]: lowest id).
