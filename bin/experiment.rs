@@ -1,1 +1,206 @@
-fn main() {}
+//! `experiment`: the researcher's command-line tool (domains, export, solve, policies, ...).
+//! A thin clap wrapper: all logic lives in the `policy_advice` library.
+
+use anyhow::{Context, Result};
+use clap::{Args, Parser, Subcommand};
+use policy_advice::domains;
+use policy_advice::mdp::{json, Mdp};
+use policy_advice::policies::{Policy, PolicyKind};
+use policy_advice::solver::{evaluate_deterministic, solve, SolveOptions};
+use std::io::Write;
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(
+    name = "experiment",
+    version,
+    about = "Reproduce and extend multi-teacher policy advice (Zhan, Bou Ammar & Taylor, IJCAI 2016)",
+    long_about = "Reproduce and extend multi-teacher policy advice (Zhan, Bou Ammar & Taylor, IJCAI 2016).\n\n\
+        Domains are named by specs: combination-lock[:n=10], grid-world[:map=rooms.txt,p=0.8], \
+        block-dude[:level=level.txt] or mdp:<file.json>."
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List domains with |S|, |A|, (s,a) pairs, optimal gain and span.
+    Domains {
+        /// Domain specs to list (default: the three built-in domains).
+        #[arg(long = "domain", value_name = "SPEC")]
+        domains: Vec<String>,
+        /// Print JSON lines instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write a domain as a JSON MDP file (DESIGN.md §2 format).
+    Export {
+        /// The domain spec.
+        #[arg(long, value_name = "SPEC")]
+        domain: String,
+        /// Output file (default: standard output).
+        #[arg(long, short)]
+        out: Option<PathBuf>,
+    },
+    /// Solve a task exactly: optimal gain, bias span and the optimal policy, as JSON.
+    Solve {
+        #[command(flatten)]
+        task: TaskArgs,
+        #[command(flatten)]
+        solver: SolverArgs,
+        /// Also print the bias h* and Q*(s,a).
+        #[arg(long)]
+        full: bool,
+    },
+    /// Write a teacher policy file (`{"fingerprint": ..., "policy": [...]}`) and print its gain.
+    Policy {
+        #[command(flatten)]
+        task: TaskArgs,
+        /// optimal, worst, random[:<seed>], epsilon:<e>[:<seed>] or file:<path>.
+        #[arg(long, default_value = "optimal")]
+        kind: String,
+        /// Output file (default: standard output).
+        #[arg(long, short)]
+        out: Option<PathBuf>,
+    },
+}
+
+/// Which task to work on.
+#[derive(Args)]
+struct TaskArgs {
+    /// A JSON MDP file.
+    #[arg(long, value_name = "FILE", conflicts_with = "domain", required_unless_present = "domain")]
+    mdp: Option<PathBuf>,
+    /// A domain spec.
+    #[arg(long, value_name = "SPEC")]
+    domain: Option<String>,
+}
+
+impl TaskArgs {
+    fn load(&self) -> Result<Mdp> {
+        match (&self.mdp, &self.domain) {
+            (Some(path), _) => Ok(json::load(path)?),
+            (None, Some(spec)) => domains::load(spec).with_context(|| format!("domain {spec:?}")),
+            (None, None) => anyhow::bail!("give --mdp <file.json> or --domain <spec>"),
+        }
+    }
+}
+
+/// Solver settings.
+#[derive(Args)]
+struct SolverArgs {
+    /// Stop when sp(u_{n+1} - u_n) < epsilon.
+    #[arg(long, default_value_t = 1e-10)]
+    epsilon: f64,
+    /// Aperiodicity transform weight tau in (0, 1].
+    #[arg(long, default_value_t = 0.9)]
+    tau: f64,
+}
+
+impl SolverArgs {
+    fn options(&self) -> SolveOptions {
+        SolveOptions { tau: self.tau, epsilon: self.epsilon, ..SolveOptions::default() }
+    }
+}
+
+fn write_out(out: &Option<PathBuf>, text: &str) -> Result<()> {
+    match out {
+        Some(path) => std::fs::write(path, text).with_context(|| format!("writing {}", path.display())),
+        None => {
+            std::io::stdout().write_all(text.as_bytes())?;
+            Ok(())
+        }
+    }
+}
+
+fn domains_table(specs: &[String], as_json: bool) -> Result<()> {
+    let defaults: Vec<String> = domains::BUILT_IN.iter().map(|s| s.to_string()).collect();
+    let specs = if specs.is_empty() { &defaults } else { specs };
+    if !as_json {
+        println!(
+            "{:<28} {:>6} {:>4} {:>7} {:>8} {:>12} {:>9}  {:<32}  notes",
+            "domain", "|S|", "|A|", "pairs", "nnz", "gain", "span", "fingerprint"
+        );
+    }
+    for spec in specs {
+        let m = domains::load(spec).with_context(|| format!("domain {spec:?}"))?;
+        let sol = solve(&m, &SolveOptions::default())?;
+        let notes = if spec.starts_with("block-dude") {
+            let (_, a) = domains::block_dude_level(spec)?;
+            format!(
+                "{} puzzle configurations ({} dead ends), {} dead-end states, shortest solution {} steps",
+                a.configurations,
+                a.dead_ends,
+                a.dead_end_states,
+                a.shortest_solution.map_or("none".into(), |n| n.to_string())
+            )
+        } else {
+            format!("start {}", m.label(m.start()))
+        };
+        if as_json {
+            let row = serde_json::json!({
+                "domain": m.name(), "states": m.n_states(), "actions": m.n_actions(), "pairs": m.n_pairs(),
+                "transitions": m.n_transitions(), "gain": sol.gain, "span": sol.span,
+                "fingerprint": m.fingerprint(), "notes": notes,
+            });
+            println!("{row}");
+        } else {
+            println!(
+                "{:<28} {:>6} {:>4} {:>7} {:>8} {:>12.6} {:>9.4}  {:<32}  {}",
+                m.name(),
+                m.n_states(),
+                m.n_actions(),
+                m.n_pairs(),
+                m.n_transitions(),
+                sol.gain,
+                sol.span,
+                m.fingerprint(),
+                notes
+            );
+        }
+    }
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Domains { domains, json } => domains_table(&domains, json),
+        Command::Export { domain, out } => {
+            let m = domains::load(&domain).with_context(|| format!("domain {domain:?}"))?;
+            write_out(&out, &json::to_json_string(&m))
+        }
+        Command::Solve { task, solver, full } => {
+            let m = task.load()?;
+            let sol = solve(&m, &solver.options())?;
+            let mut v = serde_json::json!({
+                "name": m.name(), "fingerprint": m.fingerprint(), "states": m.n_states(),
+                "gain": sol.gain, "span": sol.span, "sweeps": sol.sweeps, "policy": sol.policy,
+            });
+            if full {
+                v["bias"] = serde_json::json!(sol.bias);
+                v["q"] = serde_json::json!(sol.q);
+            }
+            println!("{v}");
+            Ok(())
+        }
+        Command::Policy { task, kind, out } => {
+            let m = task.load()?;
+            let sol = solve(&m, &SolveOptions::default())?;
+            let kind: PolicyKind = kind.parse()?;
+            let policy = Policy::build(&kind, &m, &sol)?;
+            let gain = evaluate_deterministic(&m, &policy.actions)?;
+            eprintln!(
+                "{} on {}: gain from the start {:.6} (optimal {:.6}), {} recurrent class(es)",
+                policy.kind,
+                m.name(),
+                gain.start,
+                sol.gain,
+                gain.recurrent_classes
+            );
+            write_out(&out, &(policy.to_json(&m) + "\n"))
+        }
+    }
+}
