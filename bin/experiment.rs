@@ -53,6 +53,9 @@ enum Command {
         /// Also print the bias h* and Q*(s,a).
         #[arg(long)]
         full: bool,
+        /// Solve this many times and report the median solve time (file loading excluded).
+        #[arg(long, value_name = "RUNS")]
+        timing: Option<usize>,
     },
     /// Write a teacher policy file (`{"fingerprint": ..., "policy": [...]}`) and print its gain.
     Policy {
@@ -172,13 +175,23 @@ fn main() -> Result<()> {
             let m = domains::load(&domain).with_context(|| format!("domain {domain:?}"))?;
             write_out(&out, &json::to_json_string(&m))
         }
-        Command::Solve { task, solver, full } => {
+        Command::Solve { task, solver, full, timing } => {
             let m = task.load()?;
+            let mut times = Vec::new();
+            for _ in 0..timing.unwrap_or(0) {
+                let t = std::time::Instant::now();
+                std::hint::black_box(solve(&m, &solver.options())?);
+                times.push(t.elapsed().as_secs_f64());
+            }
             let sol = solve(&m, &solver.options())?;
             let mut v = serde_json::json!({
                 "name": m.name(), "fingerprint": m.fingerprint(), "states": m.n_states(),
                 "gain": sol.gain, "span": sol.span, "sweeps": sol.sweeps, "policy": sol.policy,
             });
+            if !times.is_empty() {
+                times.sort_by(f64::total_cmp);
+                v["solve_seconds"] = serde_json::json!(times[times.len() / 2]);
+            }
             if full {
                 v["bias"] = serde_json::json!(sol.bias);
                 v["q"] = serde_json::json!(sol.q);

@@ -1,13 +1,15 @@
 //! The built-in tasks and the domain specs that name them on the command line.
 //!
 //! A spec is `name[:key=value,...]`: `combination-lock` (`combination-lock:n=20`), `grid-world`
-//! (`grid-world:map=rooms.txt,p=0.8`), `block-dude` (`block-dude:level=level.txt`) or
-//! `mdp:<file.json>`. [`load`] turns a spec into an [`Mdp`] whose name is the canonical spec, so
-//! the same names appear in every output file and in the fingerprint.
+//! (`grid-world:map=rooms.txt,p=0.8`), `block-dude` (`block-dude:level=level.txt`),
+//! `random-mdp` (`random-mdp:states=2000,actions=4,successors=5,seed=1`) or `mdp:<file.json>`.
+//! [`load`] turns a spec into an [`Mdp`] whose name is the canonical spec, so the same names
+//! appear in every output file and in the fingerprint.
 
 pub mod block_dude;
 pub mod combination_lock;
 pub mod grid_world;
+pub mod random_mdp;
 
 use crate::mdp::{json, Mdp, MdpError};
 use std::path::Path;
@@ -16,7 +18,7 @@ use std::path::Path;
 #[derive(Debug, thiserror::Error)]
 pub enum DomainError {
     /// The spec names no known domain.
-    #[error("unknown domain {0:?} (expected combination-lock, grid-world, block-dude or mdp:<file.json>)")]
+    #[error("unknown domain {0:?} (expected combination-lock, grid-world, block-dude, random-mdp or mdp:<file.json>)")]
     Unknown(String),
     /// A parameter of the spec is wrong.
     #[error("parameter {param}: {message}")]
@@ -136,6 +138,20 @@ pub fn load(spec: &str) -> Result<Mdp, DomainError> {
             grid_world::build(&map, p, name)
         }
         "block-dude" => Ok(block_dude_level(spec)?.0),
+        "random-mdp" => {
+            s.check_keys(&["states", "actions", "successors", "seed"])?;
+            let states: usize = s.parsed("states", 100)?;
+            let actions: usize = s.parsed("actions", 4)?;
+            let successors: usize = s.parsed("successors", 5)?;
+            let seed: u64 = s.parsed("seed", 0)?;
+            if states == 0 || actions == 0 || successors == 0 {
+                return Err(DomainError::Parameter {
+                    param: "states".into(),
+                    message: "states, actions and successors must all be at least 1".into(),
+                });
+            }
+            Ok(random_mdp::build(states, actions, successors, seed))
+        }
         other => Err(DomainError::Unknown(other.into())),
     }
 }

@@ -1,7 +1,9 @@
 //! The exact average-reward solver.
 //!
 //! * [`solve`]: relative value iteration with the aperiodicity transform
-//!   P' = tau P + (1 - tau) I, giving the optimal gain lambda*, the bias h*, its span sp(h*),
+//!   P' = tau P + (1 - tau) I (accelerated by partial evaluations of the greedy policy between
+//!   full sweeps, i.e. modified policy iteration; the stopping rule is always checked on a full
+//!   sweep, so the result is what plain RVI gives), giving the optimal gain lambda*, the bias h*, its span sp(h*),
 //!   Q*(s,a) = r(s,a) + sum P(s'|s,a) h*(s') - lambda*, and the greedy policy. One sweep costs
 //!   O(nnz). The transform leaves the gain unchanged and scales the bias by 1/tau.
 //! * [`evaluate`]: the exact gain of a fixed (deterministic or stochastic) policy, per state,
@@ -26,13 +28,16 @@ pub struct SolveOptions {
     pub tau: f64,
     /// Stop when sp(u_{n+1} - u_n) < epsilon (the gain is then known to within epsilon / 2).
     pub epsilon: f64,
-    /// Give up after this many sweeps.
+    /// Give up after this many full sweeps.
     pub max_sweeps: usize,
+    /// Partial evaluation sweeps of the greedy policy after each full sweep (modified policy
+    /// iteration; 0 is plain relative value iteration). Each costs about 1/|A| of a full sweep.
+    pub evaluation_steps: usize,
 }
 
 impl Default for SolveOptions {
     fn default() -> Self {
-        SolveOptions { tau: 0.9, epsilon: 1e-10, max_sweeps: 10_000_000 }
+        SolveOptions { tau: 0.9, epsilon: 1e-10, max_sweeps: 1_000_000, evaluation_steps: 8 }
     }
 }
 
@@ -70,17 +75,36 @@ pub struct Solution {
     pub sweeps: usize,
 }
 
-/// One sweep of u' = max_a [ r + tau P u ] + (1 - tau) u. Returns (min, max) of u' - u.
+/// One sweep of u' = max_a [ r + tau P u ] + (1 - tau) u. Returns (min, max) of u' - u, which
+/// bound the optimal gain; `choice` receives the maximising pair of each state.
+///
+/// The hot loop of the solver: one linear pass over the CSR arrays, O(nnz).
 #[inline]
-pub fn sweep(m: &Mdp, tau: f64, u: &[f64], out: &mut [f64]) -> (f64, f64) {
+pub fn sweep(m: &Mdp, tau: f64, u: &[f64], out: &mut [f64], choice: &mut [usize]) -> (f64, f64) {
+    let n = m.n_states();
+    assert!(u.len() == n && out.len() == n && choice.len() == n, "vectors must have one entry per state");
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-    for s in 0..m.n_states() {
+    let (next, prob) = (&m.next[..], &m.prob[..]);
+    let mut p = 0;
+    let mut t = 0;
+    for s in 0..n {
         let mut best = f64::NEG_INFINITY;
-        for p in m.pairs(s) {
-            let v = m.pair_reward(p) + tau * m.expect(p, u);
+        let pair_end = m.state_pairs[s + 1];
+        while p < pair_end {
+            let t_end = m.pair_trans[p + 1];
+            let mut acc = 0.0;
+            while t < t_end {
+                // SAFETY: the builder checks every successor id against the state count, and
+                // `u.len() == n` was asserted above.
+                acc += prob[t] * unsafe { *u.get_unchecked(next[t] as usize) };
+                t += 1;
+            }
+            let v = m.pair_reward[p] + tau * acc;
             if v > best {
                 best = v;
+                choice[s] = p;
             }
+            p += 1;
         }
         let new = best + (1.0 - tau) * u[s];
         let d = new - u[s];
@@ -89,6 +113,24 @@ pub fn sweep(m: &Mdp, tau: f64, u: &[f64], out: &mut [f64]) -> (f64, f64) {
         out[s] = new;
     }
     (lo, hi)
+}
+
+/// One sweep of u' = r_pi + tau P_pi u + (1 - tau) u for the fixed pairs `choice`: O(nnz / A).
+fn policy_sweep(m: &Mdp, tau: f64, choice: &[usize], u: &[f64], out: &mut [f64]) {
+    for (s, &p) in choice.iter().enumerate() {
+        out[s] = m.pair_reward[p] + tau * m.expect(p, u) + (1.0 - tau) * u[s];
+    }
+}
+
+/// Full sweeps without progress after which the solver stops partial evaluations.
+const STALL_LIMIT: usize = 32;
+
+/// Subtract `u[reference]` from `next` into `u`.
+fn normalise(u: &mut [f64], next: &[f64], reference: usize) {
+    let shift = next[reference];
+    for (a, b) in u.iter_mut().zip(next) {
+        *a = b - shift;
+    }
 }
 
 /// Solve for the optimal gain, bias and greedy policy.
@@ -100,19 +142,37 @@ pub fn solve(m: &Mdp, opts: &SolveOptions) -> Result<Solution, SolverError> {
     let mut u = vec![0.0; n];
     let mut next = vec![0.0; n];
     let reference = m.start();
+    let mut choice = vec![0usize; n];
     let mut sweeps = 0;
+    let mut evaluation_steps = opts.evaluation_steps;
+    let (mut best_span, mut stalled) = (f64::INFINITY, 0);
     let gain = loop {
-        let (lo, hi) = sweep(m, opts.tau, &u, &mut next);
+        let (lo, hi) = sweep(m, opts.tau, &u, &mut next, &mut choice);
         sweeps += 1;
-        let shift = next[reference];
-        for (a, b) in u.iter_mut().zip(&next) {
-            *a = b - shift;
-        }
+        normalise(&mut u, &next, reference);
         if hi - lo < opts.epsilon {
             break 0.5 * (lo + hi);
         }
         if sweeps >= opts.max_sweeps {
             return Err(SolverError::NotConverged { sweeps, span: hi - lo });
+        }
+        // Modified policy iteration: cheap partial evaluations of the current greedy policy.
+        // Only the full sweeps above decide convergence, so the answer is as exact as plain RVI.
+        // Plain RVI never increases sp(Lu - u); if the accelerated scheme stops decreasing it for
+        // STALL_LIMIT full sweeps (possible when a greedy policy is multichain), fall back to
+        // plain RVI for good.
+        if hi - lo < best_span * (1.0 - 1e-9) {
+            best_span = hi - lo;
+            stalled = 0;
+        } else {
+            stalled += 1;
+            if stalled >= STALL_LIMIT {
+                evaluation_steps = 0;
+            }
+        }
+        for _ in 0..evaluation_steps {
+            policy_sweep(m, opts.tau, &choice, &u, &mut next);
+            normalise(&mut u, &next, reference);
         }
     };
     let min = u.iter().copied().fold(f64::INFINITY, f64::min);
