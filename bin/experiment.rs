@@ -20,8 +20,9 @@ use std::path::PathBuf;
         block-dude[:level=level.txt] or mdp:<file.json>."
 )]
 struct Cli {
+    /// What to do (default: `domains`).
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
 }
 
 #[derive(Subcommand)]
@@ -169,7 +170,8 @@ fn domains_table(specs: &[String], as_json: bool) -> Result<()> {
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
-    match cli.command {
+    let command = cli.command.unwrap_or(Command::Domains { domains: Vec::new(), json: false });
+    match command {
         Command::Domains { domains, json } => domains_table(&domains, json),
         Command::Export { domain, out } => {
             let m = domains::load(&domain).with_context(|| format!("domain {domain:?}"))?;

@@ -36,6 +36,7 @@ fn random_mdp(seed: u64, s_count: usize, a_count: usize, communicating: bool) ->
 }
 
 /// Gain per state of a stochastic policy by dense repeated squaring.
+#[allow(clippy::needless_range_loop)]
 fn dense_gain(m: &Mdp, weights: &[f64]) -> Vec<f64> {
     let n = m.n_states();
     let mut p = vec![vec![0.0; n]; n];

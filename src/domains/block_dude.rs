@@ -276,11 +276,10 @@ impl Level {
         while i < order.len() {
             let c = order[i];
             let mut row = Vec::with_capacity(5);
-            for a in 0..5 {
+            for &t in &succ[c] {
                 let (target, reward) = if !live[c] {
                     (0, -1.0)
                 } else {
-                    let t = succ[c][a];
                     if self.at_exit(&configs[t]) {
                         (0, 1.0)
                     } else {

@@ -274,7 +274,7 @@ mod tests {
         // successors are sorted by state
         assert_eq!(m.successors(0), &[0, 1]);
         assert_eq!(m.pair_reward(2), 2.0);
-        assert!(m.has_transition_rewards() == false);
+        assert!(!m.has_transition_rewards());
     }
 
     #[test]

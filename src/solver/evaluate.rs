@@ -168,7 +168,7 @@ pub fn evaluate(m: &Mdp, weights: &[f64]) -> Result<PolicyGain, SolverError> {
     }
     for s in 0..m.n_states() {
         let w = &weights[m.pairs(s)];
-        if w.iter().any(|&x| !(x >= 0.0)) {
+        if w.iter().any(|&x| x.is_nan() || x < 0.0) {
             return Err(SolverError::Invalid(format!("state {s}: negative or NaN action probability")));
         }
         let total: f64 = w.iter().sum();
