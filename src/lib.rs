@@ -5,9 +5,11 @@
 //! * [`mdp`]: finite tabular MDPs (sparse CSR transitions), their fingerprint and JSON format;
 //! * [`domains`]: the combination lock, the four-rooms grid world and Block Dude;
 //! * [`solver`]: the exact average-reward solver (relative value iteration, policy gains);
-//! * [`policies`]: teacher policies (optimal, worst, random, epsilon, from a file).
+//! * [`policies`]: teacher policies (optimal, worst, random, epsilon, from a file);
+//! * [`plot`]: SVG and PNG figures.
 
 pub mod domains;
 pub mod mdp;
+pub mod plot;
 pub mod policies;
 pub mod solver;
