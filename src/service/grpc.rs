@@ -1,0 +1,256 @@
+//! The `advice.v1.Teacher` gRPC service: request validation, authorization, the fast paths
+//! answered from the ledger's in-memory index, and the charged path through the ledger writer.
+
+use super::auth::{authenticate, authorize};
+use super::error::AdviceError;
+use super::metrics::Rpc;
+use super::Inner;
+use crate::ledger::{Outcome, Peek};
+use crate::proto::v1::{
+    advise_result, teacher_server::Teacher, AdviseBatchRequest, AdviseBatchResponse, AdviseError, AdviseRequest,
+    AdviseResponse, AdviseResult, BudgetRequest, BudgetResponse, DescribeRequest, DescribeResponse,
+};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Instant;
+use tonic::{Request, Response, Status};
+
+/// The tonic service; a cheap handle on the teacher's shared state.
+#[derive(Clone)]
+pub(crate) struct GrpcTeacher {
+    pub(crate) inner: Arc<Inner>,
+}
+
+impl Inner {
+    fn check_fingerprint(&self, fingerprint: &str) -> Result<(), AdviceError> {
+        if fingerprint.is_empty() {
+            return Err(AdviceError::InvalidRequest(format!(
+                "fingerprint is empty; this teacher serves {} with fingerprint {} (see Describe)",
+                self.info.task, self.info.fingerprint
+            )));
+        }
+        if fingerprint != self.info.fingerprint {
+            return Err(AdviceError::FingerprintMismatch {
+                got: fingerprint.to_string(),
+                expected: self.info.fingerprint.clone(),
+                task: self.info.task.clone(),
+            });
+        }
+        Ok(())
+    }
+
+    fn action(&self, state: u64) -> Result<u32, AdviceError> {
+        usize::try_from(state).ok().and_then(|s| self.actions.get(s)).copied().ok_or_else(|| {
+            AdviceError::UnknownState { state, n_states: self.info.n_states, task: self.info.task.clone() }
+        })
+    }
+
+    fn left(&self, spent: u64) -> u64 {
+        self.info.budget.saturating_sub(spent)
+    }
+
+    fn count(&self, outcome: &Result<AdviseResponse, AdviceError>) {
+        let m = &self.metrics;
+        match outcome {
+            Ok(r) if r.charged => m.charges.fetch_add(1, Ordering::Relaxed),
+            Ok(_) => m.uncharged.fetch_add(1, Ordering::Relaxed),
+            Err(e) => {
+                m.error(e.code());
+                0
+            }
+        };
+    }
+
+    fn outcome(&self, student: &str, state: u64, o: Outcome) -> Result<AdviseResponse, AdviceError> {
+        match o {
+            Outcome::Charged { action, left } => Ok(AdviseResponse { state, action, budget_left: left, charged: true }),
+            Outcome::Recorded { action, left } => {
+                Ok(AdviseResponse { state, action, budget_left: left, charged: false })
+            }
+            Outcome::Exhausted { budget, spent } => {
+                Err(AdviceError::BudgetExhausted { student: student.to_string(), budget, spent })
+            }
+        }
+    }
+
+    async fn advise(
+        &self,
+        metadata: &tonic::metadata::MetadataMap,
+        req: AdviseRequest,
+    ) -> Result<AdviseResponse, AdviceError> {
+        self.metrics.queries.fetch_add(1, Ordering::Relaxed);
+        let student = authorize(self.tokens.as_ref(), metadata, &req.student_id)?;
+        self.check_fingerprint(&req.fingerprint)?;
+        let state = req.state;
+        let action = self.action(state)?;
+        match self.ledger.peek(&student, state) {
+            Peek::Recorded { action, spent } => {
+                Ok(AdviseResponse { state, action, budget_left: self.left(spent), charged: false })
+            }
+            Peek::New { spent } if spent >= self.info.budget => {
+                Err(AdviceError::BudgetExhausted { student, budget: self.info.budget, spent })
+            }
+            Peek::New { .. } => {
+                let outcome = self.ledger.charge(&student, vec![(state, action)]).await?;
+                let o = outcome.into_iter().next().ok_or_else(|| AdviceError::Ledger("no outcome".into()))?;
+                self.outcome(&student, state, o)
+            }
+        }
+    }
+
+    async fn advise_batch(
+        &self,
+        metadata: &tonic::metadata::MetadataMap,
+        req: AdviseBatchRequest,
+    ) -> Result<AdviseBatchResponse, AdviceError> {
+        let student = authorize(self.tokens.as_ref(), metadata, &req.student_id)?;
+        self.check_fingerprint(&req.fingerprint)?;
+        if req.states.len() > self.limits.max_batch {
+            return Err(AdviceError::InvalidRequest(format!(
+                "{} states in one batch, at most {} are allowed",
+                req.states.len(),
+                self.limits.max_batch
+            )));
+        }
+        self.metrics.queries.fetch_add(req.states.len() as u64, Ordering::Relaxed);
+        // Answer what the index knows; send the rest to the ledger, in order, as one job.
+        let mut results: Vec<Option<Result<AdviseResponse, AdviceError>>> = Vec::with_capacity(req.states.len());
+        let mut to_charge = Vec::new();
+        let mut slots = Vec::new();
+        for &state in &req.states {
+            let r = match self.action(state) {
+                Err(e) => Some(Err(e)),
+                Ok(action) => match self.ledger.peek(&student, state) {
+                    Peek::Recorded { action, spent } => {
+                        Some(Ok(AdviseResponse { state, action, budget_left: self.left(spent), charged: false }))
+                    }
+                    Peek::New { .. } => {
+                        slots.push(results.len());
+                        to_charge.push((state, action));
+                        None
+                    }
+                },
+            };
+            results.push(r);
+        }
+        if !to_charge.is_empty() {
+            let spent = self.ledger.spent(&student);
+            if spent >= self.info.budget {
+                for &i in &slots {
+                    results[i] =
+                        Some(Err(AdviceError::BudgetExhausted { student: student.clone(), budget: self.info.budget, spent }));
+                }
+            } else {
+                let states: Vec<u64> = to_charge.iter().map(|&(s, _)| s).collect();
+                let outcomes = self.ledger.charge(&student, to_charge).await?;
+                for ((&i, state), o) in slots.iter().zip(states).zip(outcomes) {
+                    results[i] = Some(self.outcome(&student, state, o));
+                }
+            }
+        }
+        let mut charged = 0;
+        let results = results
+            .into_iter()
+            .map(|r| {
+                let r = r.unwrap_or_else(|| Err(AdviceError::Ledger("no outcome".into())));
+                self.count(&r);
+                charged += r.as_ref().is_ok_and(|a| a.charged) as u64;
+                AdviseResult {
+                    result: Some(match r {
+                        Ok(a) => advise_result::Result::Advice(a),
+                        Err(e) => advise_result::Result::Error(AdviseError { code: e.code() as i32, message: e.to_string() }),
+                    }),
+                }
+            })
+            .collect();
+        Ok(AdviseBatchResponse { results, budget_left: self.left(self.ledger.spent(&student)), charged })
+    }
+
+    fn budget(&self, metadata: &tonic::metadata::MetadataMap, req: BudgetRequest) -> Result<BudgetResponse, AdviceError> {
+        let student = authorize(self.tokens.as_ref(), metadata, &req.student_id)?;
+        let spent = self.ledger.spent(&student);
+        Ok(BudgetResponse { student_id: student, spent, left: self.left(spent), total: self.info.budget })
+    }
+
+    fn describe(&self, metadata: &tonic::metadata::MetadataMap) -> Result<DescribeResponse, AdviceError> {
+        authenticate(self.tokens.as_ref(), metadata)?;
+        let i = &self.info;
+        Ok(DescribeResponse {
+            fingerprint: i.fingerprint.clone(),
+            task: i.task.clone(),
+            states: i.n_states,
+            actions: i.n_actions,
+            policy: i.policy.clone(),
+            default_budget: i.budget,
+            action_names: i.action_names.clone(),
+            tokens_required: self.tokens.is_some(),
+        })
+    }
+
+    /// Take a concurrency slot, time the call, count an error, log it, map it to a status.
+    async fn call<T, Fut>(&self, rpc: Rpc, f: Fut) -> Result<Response<T>, Status>
+    where
+        Fut: std::future::Future<Output = Result<T, AdviceError>>,
+    {
+        let _slot = self.slots.acquire().await.map_err(|_| Status::from(AdviceError::ShuttingDown))?;
+        let start = Instant::now();
+        let result = f.await;
+        self.metrics.observe(rpc, start.elapsed());
+        match result {
+            Ok(r) => Ok(Response::new(r)),
+            Err(e) => {
+                if rpc != Rpc::AdviseBatch && rpc != Rpc::Advise {
+                    self.metrics.error(e.code());
+                }
+                match e.code() {
+                    tonic::Code::Internal => tracing::error!(?rpc, error = %e, "request failed"),
+                    _ => tracing::debug!(?rpc, error = %e, "request refused"),
+                }
+                Err(e.into())
+            }
+        }
+    }
+}
+
+#[tonic::async_trait]
+impl Teacher for GrpcTeacher {
+    async fn describe(&self, request: Request<DescribeRequest>) -> Result<Response<DescribeResponse>, Status> {
+        let inner = &self.inner;
+        inner.call(Rpc::Describe, async { inner.describe(request.metadata()) }).await
+    }
+
+    async fn advise(&self, request: Request<AdviseRequest>) -> Result<Response<AdviseResponse>, Status> {
+        let inner = &self.inner;
+        let (metadata, _, req) = request.into_parts();
+        inner
+            .call(Rpc::Advise, async {
+                let r = inner.advise(&metadata, req).await;
+                inner.count(&r);
+                r
+            })
+            .await
+    }
+
+    async fn advise_batch(
+        &self,
+        request: Request<AdviseBatchRequest>,
+    ) -> Result<Response<AdviseBatchResponse>, Status> {
+        let inner = &self.inner;
+        let (metadata, _, req) = request.into_parts();
+        inner
+            .call(Rpc::AdviseBatch, async {
+                let r = inner.advise_batch(&metadata, req).await;
+                if let Err(e) = &r {
+                    inner.metrics.error(e.code());
+                }
+                r
+            })
+            .await
+    }
+
+    async fn budget(&self, request: Request<BudgetRequest>) -> Result<Response<BudgetResponse>, Status> {
+        let inner = &self.inner;
+        let (metadata, _, req) = request.into_parts();
+        inner.call(Rpc::Budget, async { inner.budget(&metadata, req) }).await
+    }
+}
