@@ -159,6 +159,17 @@ pub enum Peek {
     },
 }
 
+/// A queued charge job (see [`Ledger::submit`]).
+#[derive(Debug)]
+pub struct Pending(oneshot::Receiver<Result<Vec<Outcome>, LedgerError>>);
+
+impl Pending {
+    /// The outcomes, once they are durable.
+    pub async fn wait(self) -> Result<Vec<Outcome>, LedgerError> {
+        self.0.await.map_err(|_| LedgerError::Closed)?
+    }
+}
+
 /// Counters of the writer, for metrics.
 #[derive(Debug, Default)]
 pub struct LedgerStats {
@@ -331,13 +342,20 @@ impl Ledger {
     /// while the budget lasts, a recorded pair returns its recorded action. Resolves after the
     /// records are durable. One call is decided as a unit (no other job's charges interleave).
     pub async fn charge(&self, student: &str, items: Vec<(u64, u32)>) -> Result<Vec<Outcome>, LedgerError> {
+        self.submit(student, items).await?.wait().await
+    }
+
+    /// Queue a charge job like [`Ledger::charge`] but return as soon as it is queued (waiting only
+    /// while the queue is full): jobs submitted in order are decided in order, so a pipelined
+    /// caller can keep many jobs in flight. The outcomes come from [`Pending::wait`].
+    pub async fn submit(&self, student: &str, items: Vec<(u64, u32)>) -> Result<Pending, LedgerError> {
         if self.shared.closed.load(Ordering::Acquire) {
             return Err(LedgerError::Closed);
         }
         let (reply, rx) = oneshot::channel();
         let job = Job { student: student.to_string(), items, reply };
         self.tx.send(Message::Charge(job)).await.map_err(|_| LedgerError::Closed)?;
-        rx.await.map_err(|_| LedgerError::Closed)?
+        Ok(Pending(rx))
     }
 
     /// Stop taking charges, let the writer commit and answer every job queued so far, and wait
@@ -373,7 +391,13 @@ impl Drop for Ledger {
     }
 }
 
-fn writer_loop(db: Database, shared: Arc<Shared>, mut rx: mpsc::Receiver<Message>, mut next_seq: u64, max_batch: usize) {
+fn writer_loop(
+    db: Database,
+    shared: Arc<Shared>,
+    mut rx: mpsc::Receiver<Message>,
+    mut next_seq: u64,
+    max_batch: usize,
+) {
     let budget = shared.budget;
     let mut stop = false;
     while !stop {

@@ -142,7 +142,10 @@ pub fn authorize(
     }
     let student = tokens.student(token.trim()).ok_or(AdviceError::InvalidToken)?;
     if !requested.is_empty() && requested != student {
-        return Err(AdviceError::PermissionDenied { token_student: student.to_string(), requested: requested.to_string() });
+        return Err(AdviceError::PermissionDenied {
+            token_student: student.to_string(),
+            requested: requested.to_string(),
+        });
     }
     Ok(student.to_string())
 }

@@ -19,7 +19,9 @@ pub enum AdviceError {
         task: String,
     },
     /// The request's fingerprint is not the teacher's.
-    #[error("fingerprint mismatch: the request is for task {got:?}, this teacher serves {task} with fingerprint {expected}")]
+    #[error(
+        "fingerprint mismatch: the request is for task {got:?}, this teacher serves {task} with fingerprint {expected}"
+    )]
     FingerprintMismatch {
         /// The fingerprint in the request.
         got: String,

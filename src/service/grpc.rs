@@ -5,15 +5,47 @@ use super::auth::{authenticate, authorize};
 use super::error::AdviceError;
 use super::metrics::Rpc;
 use super::Inner;
-use crate::ledger::{Outcome, Peek};
+use crate::ledger::{Outcome, Peek, Pending};
 use crate::proto::v1::{
     advise_result, teacher_server::Teacher, AdviseBatchRequest, AdviseBatchResponse, AdviseError, AdviseRequest,
     AdviseResponse, AdviseResult, BudgetRequest, BudgetResponse, DescribeRequest, DescribeResponse,
 };
+use std::pin::Pin;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Instant;
-use tonic::{Request, Response, Status};
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+
+/// How far [`Inner::start`] got with a query.
+enum Started {
+    /// Answered (from the index).
+    Done(AdviseResponse),
+    /// Queued in the ledger.
+    Queued(Pending),
+}
+
+/// One query of a stream, in request order.
+enum Slot {
+    Ready(AdviseResult),
+    Queued { student: String, state: u64, pending: Pending, start: Instant },
+    Fail(Status),
+}
+
+/// Queries a stream may have in flight (read but not yet answered).
+const STREAM_WINDOW: usize = 1024;
+
+fn to_result(r: Result<AdviseResponse, AdviceError>, state: u64) -> AdviseResult {
+    AdviseResult {
+        result: Some(match r {
+            Ok(a) => advise_result::Result::Advice(a),
+            Err(e) => {
+                advise_result::Result::Error(AdviseError { code: e.code() as i32, message: e.to_string(), state })
+            }
+        }),
+    }
+}
 
 /// The tonic service; a cheap handle on the teacher's shared state.
 #[derive(Clone)]
@@ -73,6 +105,30 @@ impl Inner {
         }
     }
 
+    /// Everything of one query after authorization: answered from the index, refused, or queued
+    /// in the ledger.
+    async fn start(&self, student: &str, req: &AdviseRequest) -> Result<Started, AdviceError> {
+        self.check_fingerprint(&req.fingerprint)?;
+        let state = req.state;
+        let action = self.action(state)?;
+        match self.ledger.peek(student, state) {
+            Peek::Recorded { action, spent } => {
+                Ok(Started::Done(AdviseResponse { state, action, budget_left: self.left(spent), charged: false }))
+            }
+            Peek::New { spent } if spent >= self.info.budget => {
+                Err(AdviceError::BudgetExhausted { student: student.to_string(), budget: self.info.budget, spent })
+            }
+            Peek::New { .. } => Ok(Started::Queued(self.ledger.submit(student, vec![(state, action)]).await?)),
+        }
+    }
+
+    /// The end of a query that [`Inner::start`] queued.
+    async fn finish(&self, student: &str, state: u64, pending: Pending) -> Result<AdviseResponse, AdviceError> {
+        let outcome = pending.wait().await?;
+        let o = outcome.into_iter().next().ok_or_else(|| AdviceError::Ledger("no outcome".into()))?;
+        self.outcome(student, state, o)
+    }
+
     async fn advise(
         &self,
         metadata: &tonic::metadata::MetadataMap,
@@ -80,20 +136,22 @@ impl Inner {
     ) -> Result<AdviseResponse, AdviceError> {
         self.metrics.queries.fetch_add(1, Ordering::Relaxed);
         let student = authorize(self.tokens.as_ref(), metadata, &req.student_id)?;
-        self.check_fingerprint(&req.fingerprint)?;
-        let state = req.state;
-        let action = self.action(state)?;
-        match self.ledger.peek(&student, state) {
-            Peek::Recorded { action, spent } => {
-                Ok(AdviseResponse { state, action, budget_left: self.left(spent), charged: false })
+        match self.start(&student, &req).await? {
+            Started::Done(r) => Ok(r),
+            Started::Queued(p) => self.finish(&student, req.state, p).await,
+        }
+    }
+
+    /// The student of one message of a stream whose token (if any) named `token_student`.
+    fn stream_student(&self, token_student: Option<&str>, requested: &str) -> Result<String, AdviceError> {
+        match token_student {
+            Some(id) if requested.is_empty() || requested == id => Ok(id.to_string()),
+            Some(id) => {
+                Err(AdviceError::PermissionDenied { token_student: id.to_string(), requested: requested.to_string() })
             }
-            Peek::New { spent } if spent >= self.info.budget => {
-                Err(AdviceError::BudgetExhausted { student, budget: self.info.budget, spent })
-            }
-            Peek::New { .. } => {
-                let outcome = self.ledger.charge(&student, vec![(state, action)]).await?;
-                let o = outcome.into_iter().next().ok_or_else(|| AdviceError::Ledger("no outcome".into()))?;
-                self.outcome(&student, state, o)
+            None => {
+                super::auth::check_student_id(requested).map_err(AdviceError::InvalidRequest)?;
+                Ok(requested.to_string())
             }
         }
     }
@@ -137,8 +195,11 @@ impl Inner {
             let spent = self.ledger.spent(&student);
             if spent >= self.info.budget {
                 for &i in &slots {
-                    results[i] =
-                        Some(Err(AdviceError::BudgetExhausted { student: student.clone(), budget: self.info.budget, spent }));
+                    results[i] = Some(Err(AdviceError::BudgetExhausted {
+                        student: student.clone(),
+                        budget: self.info.budget,
+                        spent,
+                    }));
                 }
             } else {
                 let states: Vec<u64> = to_charge.iter().map(|&(s, _)| s).collect();
@@ -151,22 +212,22 @@ impl Inner {
         let mut charged = 0;
         let results = results
             .into_iter()
-            .map(|r| {
+            .zip(&req.states)
+            .map(|(r, &state)| {
                 let r = r.unwrap_or_else(|| Err(AdviceError::Ledger("no outcome".into())));
                 self.count(&r);
                 charged += r.as_ref().is_ok_and(|a| a.charged) as u64;
-                AdviseResult {
-                    result: Some(match r {
-                        Ok(a) => advise_result::Result::Advice(a),
-                        Err(e) => advise_result::Result::Error(AdviseError { code: e.code() as i32, message: e.to_string() }),
-                    }),
-                }
+                to_result(r, state)
             })
             .collect();
         Ok(AdviseBatchResponse { results, budget_left: self.left(self.ledger.spent(&student)), charged })
     }
 
-    fn budget(&self, metadata: &tonic::metadata::MetadataMap, req: BudgetRequest) -> Result<BudgetResponse, AdviceError> {
+    fn budget(
+        &self,
+        metadata: &tonic::metadata::MetadataMap,
+        req: BudgetRequest,
+    ) -> Result<BudgetResponse, AdviceError> {
         let student = authorize(self.tokens.as_ref(), metadata, &req.student_id)?;
         let spent = self.ledger.spent(&student);
         Ok(BudgetResponse { student_id: student, spent, left: self.left(spent), total: self.info.budget })
@@ -246,6 +307,93 @@ impl Teacher for GrpcTeacher {
                 r
             })
             .await
+    }
+
+    type AdviseStreamStream = Pin<Box<dyn tokio_stream::Stream<Item = Result<AdviseResult, Status>> + Send>>;
+
+    async fn advise_stream(
+        &self,
+        request: Request<Streaming<AdviseRequest>>,
+    ) -> Result<Response<Self::AdviseStreamStream>, Status> {
+        let inner = self.inner.clone();
+        let slot = inner.slots.clone().acquire_owned().await.map_err(|_| Status::from(AdviceError::ShuttingDown))?;
+        let (metadata, _, mut incoming) = request.into_parts();
+        let token_student = match &inner.tokens {
+            Some(t) => Some(authorize(Some(t), &metadata, "").inspect_err(|e| inner.metrics.error(e.code()))?),
+            None => None,
+        };
+        let (order_tx, mut order_rx) = mpsc::channel::<Slot>(STREAM_WINDOW);
+        let (out_tx, out_rx) = mpsc::channel::<Result<AdviseResult, Status>>(STREAM_WINDOW);
+
+        // Read queries, answer or queue each, and pass them on in order.
+        let reader = inner.clone();
+        let mut stopping = inner.stopping.subscribe();
+        tokio::spawn(async move {
+            let _slot = slot;
+            loop {
+                let msg = tokio::select! {
+                    m = incoming.message() => m,
+                    _ = async { drop(stopping.wait_for(|&v| v).await) } => {
+                        let _ = order_tx.send(Slot::Fail(AdviceError::ShuttingDown.into())).await;
+                        break;
+                    }
+                };
+                let req = match msg {
+                    Ok(Some(req)) => req,
+                    Ok(None) => break,
+                    Err(status) => {
+                        let _ = order_tx.send(Slot::Fail(status)).await;
+                        break;
+                    }
+                };
+                let start = Instant::now();
+                reader.metrics.queries.fetch_add(1, Ordering::Relaxed);
+                let state = req.state;
+                let started = match reader.stream_student(token_student.as_deref(), &req.student_id) {
+                    Ok(student) => reader.start(&student, &req).await.map(|s| (student, s)),
+                    Err(e) => Err(e),
+                };
+                let slot = match started {
+                    Ok((_, Started::Done(r))) => {
+                        let r = Ok(r);
+                        reader.count(&r);
+                        reader.metrics.observe(Rpc::AdviseStream, start.elapsed());
+                        Slot::Ready(to_result(r, state))
+                    }
+                    Ok((student, Started::Queued(pending))) => Slot::Queued { student, state, pending, start },
+                    Err(e) => {
+                        let r = Err(e);
+                        reader.count(&r);
+                        Slot::Ready(to_result(r, state))
+                    }
+                };
+                if order_tx.send(slot).await.is_err() {
+                    break; // the client went away
+                }
+            }
+        });
+
+        // Resolve queued queries in order and send the results.
+        let writer = inner;
+        tokio::spawn(async move {
+            while let Some(slot) = order_rx.recv().await {
+                let item = match slot {
+                    Slot::Ready(r) => Ok(r),
+                    Slot::Queued { student, state, pending, start } => {
+                        let r = writer.finish(&student, state, pending).await;
+                        writer.count(&r);
+                        writer.metrics.observe(Rpc::AdviseStream, start.elapsed());
+                        Ok(to_result(r, state))
+                    }
+                    Slot::Fail(status) => Err(status),
+                };
+                let last = item.is_err();
+                if out_tx.send(item).await.is_err() || last {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(out_rx))))
     }
 
     async fn budget(&self, request: Request<BudgetRequest>) -> Result<Response<BudgetResponse>, Status> {

@@ -13,9 +13,8 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpListener;
 
 /// Upper bounds of the latency histogram buckets, in seconds.
-pub const LATENCY_BUCKETS: [f64; 16] = [
-    25e-6, 50e-6, 100e-6, 150e-6, 250e-6, 500e-6, 1e-3, 2.5e-3, 5e-3, 10e-3, 25e-3, 50e-3, 100e-3, 250e-3, 1.0, 5.0,
-];
+pub const LATENCY_BUCKETS: [f64; 16] =
+    [25e-6, 50e-6, 100e-6, 150e-6, 250e-6, 500e-6, 1e-3, 2.5e-3, 5e-3, 10e-3, 25e-3, 50e-3, 100e-3, 250e-3, 1.0, 5.0];
 
 /// A latency histogram with fixed buckets ([`LATENCY_BUCKETS`]).
 #[derive(Debug, Default)]
@@ -62,6 +61,8 @@ pub enum Rpc {
     Advise,
     /// `AdviseBatch`.
     AdviseBatch,
+    /// One query of an `AdviseStream`.
+    AdviseStream,
     /// `Budget`.
     Budget,
     /// `Describe`.
@@ -69,11 +70,12 @@ pub enum Rpc {
 }
 
 impl Rpc {
-    const ALL: [Rpc; 4] = [Rpc::Advise, Rpc::AdviseBatch, Rpc::Budget, Rpc::Describe];
+    const ALL: [Rpc; 5] = [Rpc::Advise, Rpc::AdviseBatch, Rpc::AdviseStream, Rpc::Budget, Rpc::Describe];
     fn name(self) -> &'static str {
         match self {
             Rpc::Advise => "Advise",
             Rpc::AdviseBatch => "AdviseBatch",
+            Rpc::AdviseStream => "AdviseStream",
             Rpc::Budget => "Budget",
             Rpc::Describe => "Describe",
         }
@@ -104,7 +106,7 @@ pub struct Metrics {
     /// Queries refused because the budget was spent.
     pub budget_exhausted: AtomicU64,
     errors: [AtomicU64; CODES.len()],
-    latency: [Histogram; 4],
+    latency: [Histogram; 5],
 }
 
 impl Metrics {
@@ -134,9 +136,24 @@ impl Metrics {
             let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}");
         };
         let load = |a: &AtomicU64| a.load(Ordering::Relaxed);
-        counter(&mut out, "teacher_queries_total", "States asked (Advise calls and AdviseBatch entries).", load(&self.queries));
-        counter(&mut out, "teacher_charges_total", "Queries that spent one unit of a student's budget.", load(&self.charges));
-        counter(&mut out, "teacher_uncharged_total", "Queries answered from an earlier charge, for free.", load(&self.uncharged));
+        counter(
+            &mut out,
+            "teacher_queries_total",
+            "States asked (Advise calls and AdviseBatch entries).",
+            load(&self.queries),
+        );
+        counter(
+            &mut out,
+            "teacher_charges_total",
+            "Queries that spent one unit of a student's budget.",
+            load(&self.charges),
+        );
+        counter(
+            &mut out,
+            "teacher_uncharged_total",
+            "Queries answered from an earlier charge, for free.",
+            load(&self.uncharged),
+        );
         counter(
             &mut out,
             "teacher_budget_exhausted_total",
@@ -156,7 +173,12 @@ impl Metrics {
         }
         if let Some(l) = ledger {
             let s = l.stats();
-            counter(&mut out, "teacher_ledger_commits_total", "Durable write transactions (one fsync each).", load(&s.commits));
+            counter(
+                &mut out,
+                "teacher_ledger_commits_total",
+                "Durable write transactions (one fsync each).",
+                load(&s.commits),
+            );
             counter(&mut out, "teacher_ledger_records_total", "Charge records written.", load(&s.records));
             let _ = writeln!(
                 out,

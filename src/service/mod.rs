@@ -13,7 +13,7 @@
 //! * [`bench`]: the load generator behind `teacher bench`.
 
 pub mod auth;
-// pub mod bench;
+pub mod bench;
 pub mod client;
 pub mod error;
 mod grpc;
@@ -213,7 +213,9 @@ pub(crate) struct Inner {
     pub(crate) tokens: Option<TokenMap>,
     pub(crate) metrics: Arc<Metrics>,
     pub(crate) limits: Limits,
-    pub(crate) slots: tokio::sync::Semaphore,
+    pub(crate) slots: Arc<tokio::sync::Semaphore>,
+    /// Set to true when the teacher starts shutting down (ends open streams).
+    pub(crate) stopping: tokio::sync::watch::Sender<bool>,
     tls: Option<TlsPem>,
 }
 
@@ -264,7 +266,8 @@ impl Teacher {
                 ledger: Arc::new(ledger),
                 tokens: config.tokens,
                 metrics: Arc::new(Metrics::default()),
-                slots: tokio::sync::Semaphore::new(limits.concurrency),
+                slots: Arc::new(tokio::sync::Semaphore::new(limits.concurrency)),
+                stopping: tokio::sync::watch::Sender::new(false),
                 limits,
                 tls: config.tls,
             }),
@@ -290,7 +293,12 @@ impl Teacher {
     /// resolves. Then stop accepting, mark the health status NOT_SERVING, let in-flight requests
     /// finish (up to [`Limits::shutdown_grace`]), and close the ledger after its writer has made
     /// every accepted charge durable. Returns when all of that is done.
-    pub async fn serve<F>(self, listener: TcpListener, metrics: Option<TcpListener>, shutdown: F) -> Result<(), ServeError>
+    pub async fn serve<F>(
+        self,
+        listener: TcpListener,
+        metrics: Option<TcpListener>,
+        shutdown: F,
+    ) -> Result<(), ServeError>
     where
         F: Future<Output = ()>,
     {
@@ -327,8 +335,10 @@ impl Teacher {
         let server_signal = {
             let health = health.clone();
             let s = stopped(stop_rx.clone());
+            let inner = inner.clone();
             async move {
                 s.await;
+                inner.stopping.send_replace(true);
                 health.set_not_serving::<TeacherServer<grpc::GrpcTeacher>>().await;
                 tracing::info!("shutting down: draining in-flight requests");
             }

@@ -1,0 +1,692 @@
+//! `teacher`: serve one teacher policy over gRPC under a durable per-student budget, and query
+//! a teacher from the command line. A thin wrapper over `policy_advice::service`.
+
+use anyhow::{anyhow, bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use policy_advice::policies::PolicyKind;
+use policy_advice::proto::v1::{
+    advise_result, AdviseBatchRequest, AdviseRequest, BudgetRequest, DescribeRequest, DescribeResponse,
+};
+use policy_advice::service::bench::{self, BenchOptions};
+use policy_advice::service::client::{connect, teacher_client, Client, ClientTls};
+use policy_advice::service::{BudgetSpec, Limits, Teacher, TeacherConfig, TlsPem, TokenMap};
+use std::io::{BufRead, Write};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+#[derive(Parser)]
+#[command(
+    name = "teacher",
+    version,
+    about = "A policy-advice teacher: answers \"which action in state s?\" over gRPC, charging each student's budget durably",
+    long_about = "A policy-advice teacher (Zhan, Bou Ammar & Taylor, IJCAI 2016).\n\n\
+        `teacher serve` holds one policy for one task and answers students' per-state queries over gRPC \
+        (service advice.v1.Teacher, plus gRPC health and reflection), charging one unit of the student's budget \
+        the first time a (student, state) pair is asked and recording it durably in an embedded database before \
+        replying; asking again is free and returns the same action.\n\n\
+        `teacher ask`, `teacher budget` and `teacher describe` query a running teacher; `teacher bench` measures one."
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Serve a teacher policy (settings from flags, TEACHER_* environment variables or a TOML file).
+    Serve(ServeArgs),
+    /// Ask a teacher for its action in one or more states (charged the first time).
+    Ask(AskArgs),
+    /// Show a student's budget: spent, left, total.
+    Budget(BudgetArgs),
+    /// Show the task, the policy and the default budget of a teacher.
+    Describe(DescribeArgs),
+    /// Measure Advise latency and throughput (starts its own teacher unless --addr is given).
+    Bench(BenchArgs),
+}
+
+/// Settings of `teacher serve`. Precedence: flag, then environment variable, then the --config
+/// file, then the default.
+#[derive(Args, Default)]
+struct ServeArgs {
+    /// TOML file with any of the settings below (keys: domain, policy, listen, ledger, budget, tokens, tls_cert,
+    /// tls_key, client_ca, metrics, max_message_bytes, max_batch, concurrency, max_streams_per_connection,
+    /// request_timeout_secs, shutdown_grace_secs, worker_threads, log).
+    #[arg(long, env = "TEACHER_CONFIG", value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// The task: combination-lock[:n=10], grid-world[:map=FILE,p=0.8], block-dude or mdp:FILE.json. Required.
+    #[arg(long, env = "TEACHER_DOMAIN", value_name = "SPEC")]
+    domain: Option<String>,
+    /// The policy: optimal, worst, random:SEED, epsilon:E[:SEED] or file:PATH [default: optimal].
+    #[arg(long, env = "TEACHER_POLICY", value_name = "KIND")]
+    policy: Option<PolicyKind>,
+    /// Address to listen on; port 0 picks a free port (the bound address is printed) [default: 127.0.0.1:50051].
+    #[arg(long, env = "TEACHER_LISTEN", value_name = "ADDR")]
+    listen: Option<SocketAddr>,
+    /// The budget ledger (a redb database file, created if missing). Required.
+    #[arg(long, env = "TEACHER_LEDGER", value_name = "PATH")]
+    ledger: Option<PathBuf>,
+    /// Each student's budget: a number of charged queries, or `states` for |S| [default: states].
+    #[arg(long, env = "TEACHER_BUDGET", value_name = "N|states")]
+    budget: Option<BudgetSpec>,
+    /// TOML file mapping bearer tokens to student ids ([tokens] "TOKEN" = "STUDENT"); when given, every call
+    /// needs `authorization: Bearer TOKEN` and the student id comes from the token.
+    #[arg(long, env = "TEACHER_TOKENS", value_name = "FILE")]
+    tokens: Option<PathBuf>,
+    /// Serve TLS with this certificate chain (PEM); needs --tls-key.
+    #[arg(long, env = "TEACHER_TLS_CERT", value_name = "FILE")]
+    tls_cert: Option<PathBuf>,
+    /// The TLS private key (PEM).
+    #[arg(long, env = "TEACHER_TLS_KEY", value_name = "FILE")]
+    tls_key: Option<PathBuf>,
+    /// Require client certificates signed by this CA (PEM): mutual TLS. Needs --tls-cert and --tls-key.
+    #[arg(long, env = "TEACHER_CLIENT_CA", value_name = "FILE")]
+    client_ca: Option<PathBuf>,
+    /// Serve Prometheus metrics at http://ADDR/metrics.
+    #[arg(long, env = "TEACHER_METRICS", value_name = "ADDR")]
+    metrics: Option<SocketAddr>,
+    /// Largest gRPC message accepted or sent, in bytes [default: 4194304].
+    #[arg(long, env = "TEACHER_MAX_MESSAGE_BYTES", value_name = "BYTES")]
+    max_message_bytes: Option<usize>,
+    /// Most states in one AdviseBatch [default: 16384].
+    #[arg(long, env = "TEACHER_MAX_BATCH", value_name = "N")]
+    max_batch: Option<usize>,
+    /// Most Teacher calls handled at once; more wait [default: 1024].
+    #[arg(long, env = "TEACHER_CONCURRENCY", value_name = "N")]
+    concurrency: Option<usize>,
+    /// Most concurrent HTTP/2 streams per connection [default: 256].
+    #[arg(long, env = "TEACHER_MAX_STREAMS_PER_CONNECTION", value_name = "N")]
+    max_streams_per_connection: Option<u32>,
+    /// Per-request timeout in seconds [default: 30].
+    #[arg(long, env = "TEACHER_REQUEST_TIMEOUT_SECS", value_name = "SECS")]
+    request_timeout_secs: Option<f64>,
+    /// On SIGINT/SIGTERM, how long in-flight requests may take before connections are dropped [default: 10].
+    #[arg(long, env = "TEACHER_SHUTDOWN_GRACE_SECS", value_name = "SECS")]
+    shutdown_grace_secs: Option<f64>,
+    /// Threads of the async runtime serving gRPC; 1 runs a single-threaded runtime (the ledger writer always has
+    /// its own thread). One thread serves well over 10,000 queries/s; raise it for many busy connections on a
+    /// machine with cores to spare [default: 1].
+    #[arg(long, env = "TEACHER_WORKER_THREADS", value_name = "N")]
+    worker_threads: Option<usize>,
+    /// Log filter (tracing EnvFilter syntax, e.g. info, debug, policy_advice=debug); RUST_LOG overrides [default: info].
+    #[arg(long, env = "TEACHER_LOG", value_name = "FILTER")]
+    log: Option<String>,
+}
+
+/// How to reach a teacher.
+#[derive(Args)]
+struct Connection {
+    /// The teacher: http://HOST:PORT, or https://HOST:PORT for TLS.
+    #[arg(long, env = "TEACHER_ADDR", default_value = "http://127.0.0.1:50051", value_name = "URL")]
+    addr: String,
+    /// Bearer token (required when the teacher has a tokens file).
+    #[arg(long, env = "TEACHER_TOKEN", value_name = "TOKEN")]
+    token: Option<String>,
+    /// CA certificate (PEM) to verify the teacher's TLS certificate.
+    #[arg(long, env = "TEACHER_CA", value_name = "FILE")]
+    ca: Option<PathBuf>,
+    /// Client certificate (PEM) for mutual TLS; needs --key.
+    #[arg(long, env = "TEACHER_CLIENT_CERT", value_name = "FILE")]
+    cert: Option<PathBuf>,
+    /// Client private key (PEM) for mutual TLS.
+    #[arg(long, env = "TEACHER_CLIENT_KEY", value_name = "FILE")]
+    key: Option<PathBuf>,
+    /// Server name to verify in the teacher's certificate, if not the host of --addr.
+    #[arg(long, env = "TEACHER_TLS_DOMAIN", value_name = "NAME")]
+    tls_domain: Option<String>,
+}
+
+#[derive(Args)]
+struct AskArgs {
+    #[command(flatten)]
+    conn: Connection,
+    /// The state(s) to ask: --state 17, or --state 1,2,3 (several are sent as one AdviseBatch).
+    #[arg(long, required = true, num_args = 1.., value_delimiter = ',', value_name = "STATE")]
+    state: Vec<u64>,
+    /// The student (may be omitted with --token: the token names the student).
+    #[arg(long, env = "TEACHER_STUDENT", value_name = "ID", default_value = "")]
+    student: String,
+    /// The task fingerprint; fetched with Describe when not given.
+    #[arg(long, value_name = "HEX")]
+    fingerprint: Option<String>,
+}
+
+#[derive(Args)]
+struct BudgetArgs {
+    #[command(flatten)]
+    conn: Connection,
+    /// The student (may be omitted with --token).
+    #[arg(long, env = "TEACHER_STUDENT", value_name = "ID", default_value = "")]
+    student: String,
+}
+
+#[derive(Args)]
+struct DescribeArgs {
+    #[command(flatten)]
+    conn: Connection,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// Benchmark this (token-less) teacher instead of starting one.
+    #[arg(long, value_name = "URL")]
+    addr: Option<String>,
+    /// Domain of the teacher started by the benchmark.
+    #[arg(long, default_value = "block-dude", value_name = "SPEC")]
+    domain: String,
+    /// Sequential uncharged queries timed.
+    #[arg(long, default_value_t = 20_000)]
+    uncharged_samples: usize,
+    /// Sequential charged queries timed.
+    #[arg(long, default_value_t = 2_000)]
+    charged_samples: usize,
+    /// Concurrent clients of the throughput runs.
+    #[arg(long, value_delimiter = ',', default_value = "1,8,64")]
+    clients: Vec<usize>,
+    /// Seconds per throughput run.
+    #[arg(long, default_value_t = 3.0)]
+    seconds: f64,
+    /// Connections shared by a run's clients [default: one per client].
+    #[arg(long)]
+    connections: Option<usize>,
+    /// Queries in flight per client in the AdviseStream runs (0 skips them).
+    #[arg(long, default_value_t = 32)]
+    stream_window: usize,
+    /// --worker-threads of the teacher started by the benchmark.
+    #[arg(long, default_value_t = 1)]
+    server_threads: usize,
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Serve(args) => serve(args),
+        Command::Ask(args) => runtime().and_then(|rt| rt.block_on(ask(args))),
+        Command::Budget(args) => runtime().and_then(|rt| rt.block_on(budget(args))),
+        Command::Describe(args) => runtime().and_then(|rt| rt.block_on(describe(args))),
+        Command::Bench(args) => bench_command(args),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread().enable_all().build().context("starting the async runtime")
+}
+
+// ---------------------------------------------------------------------------------------------
+// serve
+
+/// The settings a config file may hold, all optional.
+#[derive(Default)]
+struct FileSettings {
+    domain: Option<String>,
+    policy: Option<PolicyKind>,
+    listen: Option<SocketAddr>,
+    ledger: Option<PathBuf>,
+    budget: Option<BudgetSpec>,
+    tokens: Option<PathBuf>,
+    tls_cert: Option<PathBuf>,
+    tls_key: Option<PathBuf>,
+    client_ca: Option<PathBuf>,
+    metrics: Option<SocketAddr>,
+    max_message_bytes: Option<usize>,
+    max_batch: Option<usize>,
+    concurrency: Option<usize>,
+    max_streams_per_connection: Option<u32>,
+    request_timeout_secs: Option<f64>,
+    shutdown_grace_secs: Option<f64>,
+    worker_threads: Option<usize>,
+    log: Option<String>,
+}
+
+const FILE_KEYS: [&str; 18] = [
+    "domain",
+    "policy",
+    "listen",
+    "ledger",
+    "budget",
+    "tokens",
+    "tls_cert",
+    "tls_key",
+    "client_ca",
+    "metrics",
+    "max_message_bytes",
+    "max_batch",
+    "concurrency",
+    "max_streams_per_connection",
+    "request_timeout_secs",
+    "shutdown_grace_secs",
+    "worker_threads",
+    "log",
+];
+
+/// Read a config file; every error names the file and the field.
+fn read_config(path: &Path) -> Result<FileSettings> {
+    let file = path.display().to_string();
+    let text = std::fs::read_to_string(path).with_context(|| format!("config file {file}"))?;
+    let table: toml::Table = text.parse().map_err(|e: toml::de::Error| anyhow!("config file {file}: {e}"))?;
+    let mut s = FileSettings::default();
+    for (key, value) in &table {
+        let field = |msg: String| anyhow!("config file {file}: field `{key}`: {msg}");
+        let string =
+            || value.as_str().map(str::to_string).ok_or_else(|| field(format!("expected a string, got {value}")));
+        let parsed = |what: &str| -> Result<String> {
+            string().map_err(|_| field(format!("expected {what} as a string, got {value}")))
+        };
+        let count = || -> Result<u64> {
+            value
+                .as_integer()
+                .and_then(|n| u64::try_from(n).ok())
+                .ok_or_else(|| field(format!("expected a non-negative integer, got {value}")))
+        };
+        let secs = || -> Result<f64> {
+            let v = value.as_float().or_else(|| value.as_integer().map(|n| n as f64));
+            v.filter(|v| v.is_finite() && *v > 0.0)
+                .ok_or_else(|| field(format!("expected a positive number of seconds, got {value}")))
+        };
+        let addr = || -> Result<SocketAddr> {
+            let v = parsed("an address such as \"127.0.0.1:50051\"")?;
+            v.parse().map_err(|e| field(format!("{v:?}: {e}")))
+        };
+        match key.as_str() {
+            "domain" => s.domain = Some(string()?),
+            "policy" => {
+                let v = string()?;
+                s.policy = Some(v.parse().map_err(|e| field(format!("{e}")))?);
+            }
+            "listen" => s.listen = Some(addr()?),
+            "metrics" => s.metrics = Some(addr()?),
+            "ledger" => s.ledger = Some(PathBuf::from(string()?)),
+            "tokens" => s.tokens = Some(PathBuf::from(string()?)),
+            "tls_cert" => s.tls_cert = Some(PathBuf::from(string()?)),
+            "tls_key" => s.tls_key = Some(PathBuf::from(string()?)),
+            "client_ca" => s.client_ca = Some(PathBuf::from(string()?)),
+            "budget" => {
+                s.budget = Some(match value {
+                    toml::Value::Integer(_) => BudgetSpec::Fixed(count()?),
+                    toml::Value::String(v) => v.parse().map_err(field)?,
+                    other => return Err(field(format!("expected \"states\" or a non-negative integer, got {other}"))),
+                })
+            }
+            "max_message_bytes" => s.max_message_bytes = Some(count()? as usize),
+            "max_batch" => s.max_batch = Some(count()? as usize),
+            "concurrency" => s.concurrency = Some(count()? as usize),
+            "max_streams_per_connection" => {
+                s.max_streams_per_connection = Some(u32::try_from(count()?).map_err(|_| field("too large".into()))?)
+            }
+            "request_timeout_secs" => s.request_timeout_secs = Some(secs()?),
+            "shutdown_grace_secs" => s.shutdown_grace_secs = Some(secs()?),
+            "worker_threads" => s.worker_threads = Some(count()? as usize),
+            "log" => s.log = Some(string()?),
+            other => bail!("config file {file}: unknown field `{other}` (known fields: {})", FILE_KEYS.join(", ")),
+        }
+    }
+    Ok(s)
+}
+
+fn positive_secs(v: f64, what: &str) -> Result<Duration> {
+    if v.is_finite() && v > 0.0 {
+        Ok(Duration::from_secs_f64(v))
+    } else {
+        bail!("{what}: expected a positive number of seconds, got {v}")
+    }
+}
+
+/// The merged settings of `teacher serve`.
+struct Settings {
+    config: TeacherConfig,
+    listen: SocketAddr,
+    metrics: Option<SocketAddr>,
+    worker_threads: usize,
+    log: String,
+}
+
+fn settings(args: ServeArgs) -> Result<Settings> {
+    let file = match &args.config {
+        Some(path) => read_config(path)?,
+        None => FileSettings::default(),
+    };
+    let from = |what: &str| match &args.config {
+        Some(p) => format!(
+            "--{what} (or TEACHER_{} or `{}` in {})",
+            what.to_uppercase().replace('-', "_"),
+            what.replace('-', "_"),
+            p.display()
+        ),
+        None => format!("--{what} (or TEACHER_{})", what.to_uppercase().replace('-', "_")),
+    };
+    let domain = args.domain.or(file.domain).ok_or_else(|| anyhow!("no domain: give {}", from("domain")))?;
+    let ledger = args.ledger.or(file.ledger).ok_or_else(|| anyhow!("no ledger: give {}", from("ledger")))?;
+    let policy = args.policy.or(file.policy).unwrap_or(PolicyKind::Optimal);
+    let mut config = TeacherConfig::new(domain, policy, ledger);
+    config.budget = args.budget.or(file.budget).unwrap_or_default();
+    if let Some(path) = args.tokens.or(file.tokens) {
+        config.tokens = Some(TokenMap::load(&path).map_err(|e| anyhow!("tokens file {e}"))?);
+    }
+    let (cert, key, ca) =
+        (args.tls_cert.or(file.tls_cert), args.tls_key.or(file.tls_key), args.client_ca.or(file.client_ca));
+    config.tls = match (cert, key) {
+        (Some(cert), Some(key)) => Some(TlsPem::load(&cert, &key, ca.as_deref())?),
+        (None, None) if ca.is_some() => bail!("--client-ca needs --tls-cert and --tls-key: mutual TLS is TLS first"),
+        (None, None) => None,
+        (Some(_), None) => bail!("--tls-cert needs --tls-key"),
+        (None, Some(_)) => bail!("--tls-key needs --tls-cert"),
+    };
+    let d = Limits::default();
+    config.limits = Limits {
+        max_message_bytes: args.max_message_bytes.or(file.max_message_bytes).unwrap_or(d.max_message_bytes),
+        max_batch: args.max_batch.or(file.max_batch).unwrap_or(d.max_batch),
+        concurrency: args.concurrency.or(file.concurrency).unwrap_or(d.concurrency),
+        max_streams_per_connection: args
+            .max_streams_per_connection
+            .or(file.max_streams_per_connection)
+            .unwrap_or(d.max_streams_per_connection),
+        request_timeout: match args.request_timeout_secs.or(file.request_timeout_secs) {
+            Some(v) => positive_secs(v, "request timeout")?,
+            None => d.request_timeout,
+        },
+        shutdown_grace: match args.shutdown_grace_secs.or(file.shutdown_grace_secs) {
+            Some(v) => positive_secs(v, "shutdown grace")?,
+            None => d.shutdown_grace,
+        },
+    };
+    Ok(Settings {
+        config,
+        listen: args.listen.or(file.listen).unwrap_or_else(|| SocketAddr::from(([127, 0, 0, 1], 50051))),
+        metrics: args.metrics.or(file.metrics),
+        worker_threads: match args.worker_threads.or(file.worker_threads).unwrap_or(1) {
+            0 => bail!("worker threads: at least 1"),
+            n => n,
+        },
+        log: args.log.or(file.log).unwrap_or_else(|| "info".into()),
+    })
+}
+
+fn init_tracing(filter: &str) -> Result<()> {
+    let filter = match std::env::var("RUST_LOG") {
+        Ok(v) if !v.is_empty() => {
+            tracing_subscriber::EnvFilter::try_new(&v).with_context(|| format!("RUST_LOG={v:?}"))?
+        }
+        _ => tracing_subscriber::EnvFilter::try_new(filter).with_context(|| format!("log filter {filter:?}"))?,
+    };
+    use std::io::IsTerminal;
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_writer(std::io::stderr)
+        .init();
+    Ok(())
+}
+
+async fn shutdown_signal() {
+    use tokio::signal::unix::{signal, SignalKind};
+    match signal(SignalKind::terminate()) {
+        Ok(mut term) => {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => tracing::info!("SIGINT received"),
+                _ = term.recv() => tracing::info!("SIGTERM received"),
+            }
+        }
+        Err(e) => {
+            tracing::warn!(error = %e, "cannot watch SIGTERM; only SIGINT stops the teacher");
+            let _ = tokio::signal::ctrl_c().await;
+            tracing::info!("SIGINT received");
+        }
+    }
+}
+
+fn serve(args: ServeArgs) -> Result<()> {
+    let s = settings(args)?;
+    init_tracing(&s.log)?;
+    let rt = match s.worker_threads {
+        1 => tokio::runtime::Builder::new_current_thread().enable_all().build(),
+        n => tokio::runtime::Builder::new_multi_thread().worker_threads(n).enable_all().build(),
+    }
+    .context("starting the async runtime")?;
+    rt.block_on(async move {
+        let listener = policy_advice::service::bind(s.listen).await?;
+        let metrics = match s.metrics {
+            Some(addr) => Some(policy_advice::service::bind(addr).await?),
+            None => None,
+        };
+        let config = s.config;
+        let teacher = tokio::task::spawn_blocking(move || Teacher::open(config)).await??;
+        let mut out = std::io::stdout().lock();
+        writeln!(out, "listening on {}", listener.local_addr()?)?;
+        if let Some(m) = &metrics {
+            writeln!(out, "metrics on http://{}/metrics", m.local_addr()?)?;
+        }
+        writeln!(out, "task {} fingerprint {}", teacher.info().task, teacher.info().fingerprint)?;
+        out.flush()?;
+        drop(out);
+        teacher.serve(listener, metrics, shutdown_signal()).await?;
+        Ok(())
+    })
+}
+
+// ---------------------------------------------------------------------------------------------
+// client commands
+
+fn read_file(path: &Path, what: &str) -> Result<Vec<u8>> {
+    std::fs::read(path).with_context(|| format!("{what} {}", path.display()))
+}
+
+async fn client(conn: &Connection) -> Result<Client> {
+    let tls = conn.ca.is_some() || conn.cert.is_some() || conn.addr.starts_with("https://");
+    let addr = if conn.addr.contains("://") {
+        conn.addr.clone()
+    } else {
+        format!("{}://{}", if tls { "https" } else { "http" }, conn.addr)
+    };
+    let tls = if tls {
+        let identity = match (&conn.cert, &conn.key) {
+            (Some(c), Some(k)) => Some((read_file(c, "client certificate")?, read_file(k, "client key")?)),
+            (None, None) => None,
+            _ => bail!("--cert and --key go together"),
+        };
+        let ca = conn.ca.as_ref().map(|p| read_file(p, "CA certificate")).transpose()?;
+        if ca.is_none() {
+            bail!("an https:// teacher needs --ca (the CA certificate that signed the teacher's certificate)");
+        }
+        Some(ClientTls { ca, identity, domain: conn.tls_domain.clone() })
+    } else {
+        None
+    };
+    let channel = connect(&addr, tls.as_ref()).await?;
+    Ok(teacher_client(channel, conn.token.as_deref())?)
+}
+
+fn code_name(code: tonic::Code) -> &'static str {
+    use tonic::Code::*;
+    match code {
+        Ok => "OK",
+        Cancelled => "CANCELLED",
+        Unknown => "UNKNOWN",
+        InvalidArgument => "INVALID_ARGUMENT",
+        DeadlineExceeded => "DEADLINE_EXCEEDED",
+        NotFound => "NOT_FOUND",
+        AlreadyExists => "ALREADY_EXISTS",
+        PermissionDenied => "PERMISSION_DENIED",
+        ResourceExhausted => "RESOURCE_EXHAUSTED",
+        FailedPrecondition => "FAILED_PRECONDITION",
+        Aborted => "ABORTED",
+        OutOfRange => "OUT_OF_RANGE",
+        Unimplemented => "UNIMPLEMENTED",
+        Internal => "INTERNAL",
+        Unavailable => "UNAVAILABLE",
+        DataLoss => "DATA_LOSS",
+        Unauthenticated => "UNAUTHENTICATED",
+    }
+}
+
+fn status(e: tonic::Status) -> anyhow::Error {
+    anyhow!("{}: {}", code_name(e.code()), e.message())
+}
+
+async fn fetch_describe(c: &mut Client) -> Result<DescribeResponse> {
+    Ok(c.describe(DescribeRequest {}).await.map_err(status)?.into_inner())
+}
+
+fn action_name(d: &DescribeResponse, a: u32) -> String {
+    d.action_names.get(a as usize).cloned().unwrap_or_else(|| a.to_string())
+}
+
+async fn ask(args: AskArgs) -> Result<()> {
+    let mut c = client(&args.conn).await?;
+    let d = fetch_describe(&mut c).await?;
+    let fingerprint = args.fingerprint.clone().unwrap_or_else(|| d.fingerprint.clone());
+    let line = |state: u64, action: u32, charged: bool, left: u64| {
+        println!(
+            "state {state}: action {action} ({}), {}, budget left {left}",
+            action_name(&d, action),
+            if charged { "charged" } else { "not charged (asked before)" }
+        )
+    };
+    if let [state] = args.state[..] {
+        let r = c
+            .advise(AdviseRequest { student_id: args.student.clone(), fingerprint, state })
+            .await
+            .map_err(status)?
+            .into_inner();
+        line(r.state, r.action, r.charged, r.budget_left);
+        return Ok(());
+    }
+    let r = c
+        .advise_batch(AdviseBatchRequest { student_id: args.student.clone(), fingerprint, states: args.state.clone() })
+        .await
+        .map_err(status)?
+        .into_inner();
+    let mut failed = 0;
+    for (state, result) in args.state.iter().zip(&r.results) {
+        match &result.result {
+            Some(advise_result::Result::Advice(a)) => line(a.state, a.action, a.charged, a.budget_left),
+            Some(advise_result::Result::Error(e)) => {
+                failed += 1;
+                println!("state {state}: {}: {}", code_name(tonic::Code::from_i32(e.code)), e.message)
+            }
+            None => {
+                failed += 1;
+                println!("state {state}: no result")
+            }
+        }
+    }
+    println!("{} charged, budget left {}", r.charged, r.budget_left);
+    if failed > 0 {
+        bail!("{failed} of {} states were refused", args.state.len());
+    }
+    Ok(())
+}
+
+async fn budget(args: BudgetArgs) -> Result<()> {
+    let mut c = client(&args.conn).await?;
+    let r = c.budget(BudgetRequest { student_id: args.student.clone() }).await.map_err(status)?.into_inner();
+    println!("student {}: spent {}, left {}, total {}", r.student_id, r.spent, r.left, r.total);
+    Ok(())
+}
+
+async fn describe(args: DescribeArgs) -> Result<()> {
+    let mut c = client(&args.conn).await?;
+    let d = fetch_describe(&mut c).await?;
+    println!("task         {}", d.task);
+    println!("fingerprint  {}", d.fingerprint);
+    println!("states       {}", d.states);
+    println!("actions      {} ({})", d.actions, d.action_names.join(", "));
+    println!("policy       {}", d.policy);
+    println!("budget       {} per student", d.default_budget);
+    println!("tokens       {}", if d.tokens_required { "required" } else { "not required" });
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+// bench
+
+/// A teacher child process started by `teacher bench`, stopped with SIGTERM when dropped.
+struct Child {
+    child: std::process::Child,
+    dir: PathBuf,
+}
+
+impl Drop for Child {
+    fn drop(&mut self) {
+        // SAFETY: kill(2) on the pid of a child we started and have not yet reaped.
+        unsafe { libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM) };
+        let _ = self.child.wait();
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+fn start_teacher(domain: &str, threads: usize) -> Result<(Child, String)> {
+    let dir = std::env::temp_dir().join(format!("teacher-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let exe = std::env::current_exe().context("locating the teacher binary")?;
+    let mut child = std::process::Command::new(exe)
+        .args(["serve", "--domain", domain, "--listen", "127.0.0.1:0", "--log", "warn", "--worker-threads"])
+        .arg(threads.to_string())
+        .arg("--ledger")
+        .arg(dir.join("bench.redb"))
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .context("starting a teacher")?;
+    let stdout = child.stdout.take().context("teacher stdout")?;
+    let child = Child { child, dir };
+    let mut lines = std::io::BufReader::new(stdout).lines();
+    let addr = loop {
+        match lines.next() {
+            Some(line) => {
+                if let Some(a) = line?.strip_prefix("listening on ") {
+                    break a.to_string();
+                }
+            }
+            None => bail!("the teacher exited before listening"),
+        }
+    };
+    // Keep draining its stdout so that it never blocks on a full pipe.
+    std::thread::spawn(move || lines.for_each(drop));
+    Ok((child, format!("http://{addr}")))
+}
+
+fn bench_command(args: BenchArgs) -> Result<()> {
+    let (child, addr) = match &args.addr {
+        Some(a) => (None, a.clone()),
+        None => {
+            let (c, a) = start_teacher(&args.domain, args.server_threads)?;
+            (Some(c), a)
+        }
+    };
+    let mut opts = BenchOptions::new(addr.clone());
+    opts.uncharged_samples = args.uncharged_samples;
+    opts.charged_samples = args.charged_samples;
+    opts.clients = args.clients.clone();
+    opts.duration = positive_secs(args.seconds, "--seconds")?;
+    opts.connections = args.connections;
+    opts.stream_window = args.stream_window;
+    // The load generator runs on one thread, like a student daemon's network loop; the other
+    // core is left to the teacher.
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let report = rt.block_on(bench::run(&opts))?;
+    drop(rt);
+    println!(
+        "teacher at {addr}{}",
+        if child.is_some() { " (started by the benchmark, durable ledger in a temp dir)" } else { "" }
+    );
+    println!(
+        "machine: {} cores, {}",
+        std::thread::available_parallelism().map_or(0, |n| n.get()),
+        std::fs::read_to_string("/proc/cpuinfo")
+            .ok()
+            .and_then(|c| c.lines().find(|l| l.starts_with("model name")).map(|l| l
+                .split(':')
+                .nth(1)
+                .unwrap_or("")
+                .trim()
+                .to_string()))
+            .unwrap_or_else(|| "unknown CPU".into())
+    );
+    print!("{report}");
+    drop(child);
+    Ok(())
+}
