@@ -5,9 +5,21 @@
 //! * [`mdp`]: finite tabular MDPs (sparse CSR transitions), their fingerprint and JSON format;
 //! * [`domains`]: the combination lock, the four-rooms grid world and Block Dude;
 //! * [`solver`]: the exact average-reward solver (relative value iteration, policy gains);
-//! * [`policies`]: teacher policies (optimal, worst, random, epsilon, from a file).
+//! * [`policies`]: teacher policies (optimal, worst, random, epsilon, from a file);
+//! * [`advisor`]: the seam to the teachers ([`advisor::Advisor`]) and in-process teachers;
+//! * [`grand_teacher`]: the majority vote of the teachers, built online or offline;
+//! * [`regal`]: the student's own learner, REGAL.C as span-constrained extended value iteration;
+//! * [`mixing`]: the paper's mixing loop (Algorithm 3), steppable and checkpointable;
+//! * [`baselines`]: the optimal policy, REGAL.C alone, RLPA, policy reuse, budgeted advising;
+//! * [`measures`]: rewards, regret, the regret ratio with its empirical-Bernstein interval;
+//! * [`experiment`]: the library side of `experiment run` (method dispatch, tables, CSV);
+//! * [`seeding`]: reproducible seeds for every random choice.
 
+pub mod advisor;
 pub mod domains;
+pub mod grand_teacher;
 pub mod mdp;
 pub mod policies;
+pub mod regal;
+pub mod seeding;
 pub mod solver;

@@ -1,0 +1,396 @@
+//! REGAL.C (Bartlett & Tewari 2009; the paper's Algorithm 1), made tractable the way SCAL's ScOpt
+//! does it (Fruit, Pirotta, Lazaric & Ortner, ICML 2018), as DESIGN.md §6 specifies.
+//!
+//! * **Data** ([`Counts`]): N(s,a) and N(s,a,s'), stored sparsely (each pair keeps only the
+//!   successors it has seen), plus the sum of observed rewards. P_hat = N(s,a,s') / max(N(s,a), 1).
+//! * **Confidence set**: ||P - P_hat(s,a)||_1 <= alpha * sqrt(12 |S| log(2 |A| t / delta) /
+//!   max(N(s,a), 1)) ([`planner::l1_radius`]; t = steps of data, alpha = the confidence scale, 1 =
+//!   the paper's radius). Rewards are known by default ([`RewardModel::Known`]: the planner uses
+//!   the task's r(s,a)); [`RewardModel::Estimated`] uses the empirical mean plus UCRL2's Hoeffding
+//!   bonus alpha * sqrt(7 log(2 |S| |A| t / delta) / (2 max(N, 1))), capped at the largest reward.
+//! * **Inner maximisation** ([`inner`]): UCRL2's sort-and-shift over the L1 ball, O(support).
+//! * **Operator**: rewards rescaled to [0, 1] by the task's reward range, the aperiodicity
+//!   transform with tau (default 0.9), so the span bound inside is H' = H / (r_max - r_min) / tau
+//!   (H is given in the task's own reward units, like the solver's sp(h*)); the truncated operator
+//!   (T u)(s) = min(L u(s), min_s' L u(s') + H'), iterated as relative value iteration until
+//!   sp(T u - u) < epsilon (default UCRL2's 1/sqrt(t)). Where the truncation binds the policy mixes
+//!   the optimistic action with the pessimistic one (reward 0, the worst transition of the ball:
+//!   the augmented MDP of SCAL) with the weight that makes the mixture's value equal the threshold.
+//!   With H at least the span of the optimistic bias this is UCRL2's extended value iteration.
+//! * **Ties** between optimistic actions (common while every pair is still fully uncertain) go to
+//!   the pair tried least often, then to the lowest action id: the values are equal, and this
+//!   choice makes the plan explore untried pairs first instead of repeating one action id.
+//! * **Warm starts**: each call starts from the previous call's values.
+//! * **Episodes** ([`EpisodeRule`]): UCRL2's rule for REGAL.C alone, a new policy as soon as some
+//!   pair's count within the episode reaches its count at the episode's start (at least 1).
+//!
+//! [`RegalLearner`] bundles the data, the planner and the current policy; the mixing loop, the
+//! REGAL.C baseline and the single-teacher baselines all learn through it.
+
+pub mod inner;
+pub mod planner;
+
+pub use planner::{l1_radius, reward_bounds, reward_radius, MixedState, Plan, PlanStats, Planner};
+
+use crate::mdp::Mdp;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::str::FromStr;
+
+/// Errors in REGAL.C's settings.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RegalError {
+    /// A setting is out of range; `field` names it.
+    #[error("{field}: {message}")]
+    Invalid {
+        /// The setting (for example `delta`).
+        field: &'static str,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+/// How the planner treats rewards.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum RewardModel {
+    /// The task's expected rewards r(s,a) are known (the paper's setting).
+    #[default]
+    Known,
+    /// Rewards are estimated from observations with a Hoeffding bonus.
+    Estimated,
+}
+
+impl FromStr for RewardModel {
+    type Err = RegalError;
+    fn from_str(s: &str) -> Result<Self, RegalError> {
+        match s {
+            "known" => Ok(RewardModel::Known),
+            "estimated" => Ok(RewardModel::Estimated),
+            _ => Err(RegalError::Invalid { field: "rewards", message: format!("{s:?}: expected known or estimated") }),
+        }
+    }
+}
+
+impl fmt::Display for RewardModel {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            RewardModel::Known => "known",
+            RewardModel::Estimated => "estimated",
+        })
+    }
+}
+
+/// Settings of REGAL.C.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RegalConfig {
+    /// Span bound H on the bias, in the task's reward units (paper: 1000).
+    pub span_bound: f64,
+    /// Confidence parameter delta in (0, 1) (paper: 0.8).
+    pub delta: f64,
+    /// Scale alpha of the confidence radius (1 = the paper's radius; UCRL codes often use 0.1).
+    pub confidence_scale: f64,
+    /// Aperiodicity transform weight tau in (0, 1] (default 0.9).
+    pub tau: f64,
+    /// Known or estimated rewards.
+    pub rewards: RewardModel,
+    /// Stopping tolerance on sp(u_{n+1} - u_n) in rescaled units; `None`: 1/sqrt(t) (UCRL2).
+    pub epsilon: Option<f64>,
+    /// Sweep limit per planning call (the plan then reports `converged: false`).
+    pub max_sweeps: usize,
+}
+
+impl Default for RegalConfig {
+    fn default() -> Self {
+        RegalConfig {
+            span_bound: 1000.0,
+            delta: 0.8,
+            confidence_scale: 1.0,
+            tau: 0.9,
+            rewards: RewardModel::Known,
+            epsilon: None,
+            max_sweeps: 100_000,
+        }
+    }
+}
+
+impl RegalConfig {
+    /// Check every setting.
+    pub fn validate(&self) -> Result<(), RegalError> {
+        let bad = |field, message: String| Err(RegalError::Invalid { field, message });
+        if !(self.span_bound > 0.0) {
+            return bad("span-bound", format!("{} is not positive", self.span_bound));
+        }
+        if !(self.delta > 0.0 && self.delta < 1.0) {
+            return bad("delta", format!("{} is not in (0, 1)", self.delta));
+        }
+        if !(self.confidence_scale >= 0.0 && self.confidence_scale.is_finite()) {
+            return bad("confidence-scale", format!("{} is not a non-negative number", self.confidence_scale));
+        }
+        if !(self.tau > 0.0 && self.tau <= 1.0) {
+            return bad("tau", format!("{} is not in (0, 1]", self.tau));
+        }
+        if let Some(e) = self.epsilon {
+            if !(e > 0.0) {
+                return bad("epsilon", format!("{e} is not positive"));
+            }
+        }
+        if self.max_sweeps == 0 {
+            return bad("max-sweeps", "must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// The student's data: visit and transition counts, stored sparsely, and reward sums.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Counts {
+    n: Vec<u64>,
+    successors: Vec<Vec<(u32, u64)>>,
+    reward_sum: Vec<f64>,
+    total: u64,
+}
+
+impl Counts {
+    /// No data yet, for a task shaped like `mdp`.
+    pub fn new(mdp: &Mdp) -> Self {
+        let p = mdp.n_pairs();
+        Counts { n: vec![0; p], successors: vec![Vec::new(); p], reward_sum: vec![0.0; p], total: 0 }
+    }
+
+    /// Record one step: pair `p` led to `next` and paid `reward`.
+    #[inline]
+    pub fn record(&mut self, p: usize, next: usize, reward: f64) {
+        self.n[p] += 1;
+        self.reward_sum[p] += reward;
+        self.total += 1;
+        let succ = &mut self.successors[p];
+        match succ.binary_search_by_key(&(next as u32), |e| e.0) {
+            Ok(i) => succ[i].1 += 1,
+            Err(i) => succ.insert(i, (next as u32, 1)),
+        }
+    }
+
+    /// N(s,a) of pair `p`.
+    #[inline]
+    pub fn n(&self, p: usize) -> u64 {
+        self.n[p]
+    }
+
+    /// The successors seen from pair `p` with their counts, sorted by state.
+    #[inline]
+    pub fn successors(&self, p: usize) -> &[(u32, u64)] {
+        &self.successors[p]
+    }
+
+    /// Sum of the rewards observed on pair `p`.
+    pub fn reward_sum(&self, p: usize) -> f64 {
+        self.reward_sum[p]
+    }
+
+    /// Steps recorded.
+    pub fn total(&self) -> u64 {
+        self.total
+    }
+
+    /// Number of distinct (s, a, s') seen: the non-zeros of P_hat.
+    pub fn nnz(&self) -> usize {
+        self.successors.iter().map(Vec::len).sum()
+    }
+
+    /// Number of pairs tried at least once.
+    pub fn pairs_tried(&self) -> usize {
+        self.n.iter().filter(|&&n| n > 0).count()
+    }
+}
+
+/// The action choice in one state: the optimistic pair with probability `weight`, else the
+/// pessimistic pair (the same pair where the truncation does not bind).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Choice {
+    /// Pair taken with probability `weight`.
+    pub optimistic: usize,
+    /// Pair taken with probability `1 - weight`.
+    pub pessimistic: usize,
+    /// Probability of the optimistic pair.
+    pub weight: f64,
+}
+
+impl Choice {
+    /// Always pair `p`.
+    pub fn pure(p: usize) -> Self {
+        Choice { optimistic: p, pessimistic: p, weight: 1.0 }
+    }
+}
+
+/// A stationary policy that mixes at most two actions per state, as REGAL.C's planner returns.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StochasticPolicy {
+    /// One choice per state.
+    pub choices: Vec<Choice>,
+}
+
+impl StochasticPolicy {
+    /// Draw the pair to take in state `s` (draws from `rng` only where the policy mixes).
+    #[inline]
+    pub fn sample<R: Rng + ?Sized>(&self, s: usize, rng: &mut R) -> usize {
+        let c = &self.choices[s];
+        if c.weight >= 1.0 || c.optimistic == c.pessimistic {
+            c.optimistic
+        } else if c.weight <= 0.0 || rng.random::<f64>() >= c.weight {
+            c.pessimistic
+        } else {
+            c.optimistic
+        }
+    }
+
+    /// The most likely action id in each state.
+    pub fn greedy_actions(&self, mdp: &Mdp) -> Vec<usize> {
+        self.choices
+            .iter()
+            .map(|c| mdp.pair_action(if c.weight >= 0.5 { c.optimistic } else { c.pessimistic }))
+            .collect()
+    }
+
+    /// Probability of each pair (for [`crate::solver::evaluate`]).
+    pub fn pair_weights(&self, mdp: &Mdp) -> Vec<f64> {
+        let mut w = vec![0.0; mdp.n_pairs()];
+        for c in &self.choices {
+            w[c.optimistic] += c.weight;
+            w[c.pessimistic] += 1.0 - c.weight;
+        }
+        w
+    }
+
+    /// Number of states where the policy mixes two actions.
+    pub fn mixed_states(&self) -> usize {
+        self.choices.iter().filter(|c| c.optimistic != c.pessimistic && c.weight > 0.0 && c.weight < 1.0).count()
+    }
+}
+
+/// UCRL2's episode rule: a new policy once some pair's count within the episode reaches
+/// max(1, its count at the start of the episode).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRule {
+    start: Vec<u64>,
+    episodes: u64,
+}
+
+impl EpisodeRule {
+    /// A rule whose first episode starts with `counts`.
+    pub fn new(counts: &Counts) -> Self {
+        EpisodeRule { start: counts.n.clone(), episodes: 1 }
+    }
+
+    /// Start a new episode with the current counts.
+    pub fn begin(&mut self, counts: &Counts) {
+        self.start.clone_from(&counts.n);
+        self.episodes += 1;
+    }
+
+    /// Whether the episode must end after pair `p` was just recorded.
+    #[inline]
+    pub fn should_end(&self, counts: &Counts, p: usize) -> bool {
+        counts.n[p] - self.start[p] >= self.start[p].max(1)
+    }
+
+    /// Episodes started so far.
+    pub fn episodes(&self) -> u64 {
+        self.episodes
+    }
+}
+
+/// REGAL.C as a learner: its data, its planner and its current policy. Before the first plan
+/// it acts uniformly at random (the mixing loop's pi_hat_1). Serialisable for checkpoints.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RegalLearner {
+    config: RegalConfig,
+    counts: Counts,
+    planner: Planner,
+    policy: Option<StochasticPolicy>,
+    last: Option<PlanStats>,
+    plans: u64,
+}
+
+impl RegalLearner {
+    /// A learner with no data for task `mdp`.
+    pub fn new(mdp: &Mdp, config: RegalConfig) -> Result<Self, RegalError> {
+        config.validate()?;
+        Ok(RegalLearner {
+            config,
+            counts: Counts::new(mdp),
+            planner: Planner::new(),
+            policy: None,
+            last: None,
+            plans: 0,
+        })
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &RegalConfig {
+        &self.config
+    }
+
+    /// The data.
+    pub fn counts(&self) -> &Counts {
+        &self.counts
+    }
+
+    /// The current policy (`None`: uniform random, before the first plan).
+    pub fn policy(&self) -> Option<&StochasticPolicy> {
+        self.policy.as_ref()
+    }
+
+    /// Statistics of the last plan.
+    pub fn last_plan(&self) -> Option<&PlanStats> {
+        self.last.as_ref()
+    }
+
+    /// Planning calls so far.
+    pub fn plans(&self) -> u64 {
+        self.plans
+    }
+
+    /// Record one step.
+    #[inline]
+    pub fn observe(&mut self, p: usize, next: usize, reward: f64) {
+        self.counts.record(p, next, reward);
+    }
+
+    /// Recompute the policy from all the data (warm-started).
+    pub fn replan(&mut self, mdp: &Mdp) -> &PlanStats {
+        let plan = self.planner.plan(mdp, &self.counts, &self.config);
+        if !plan.stats.converged {
+            tracing::warn!(
+                sweeps = plan.stats.sweeps,
+                "REGAL.C planning stopped at the sweep limit before sp(u_n+1 - u_n) < epsilon"
+            );
+        }
+        self.policy = Some(plan.policy);
+        self.plans += 1;
+        self.last.insert(plan.stats)
+    }
+
+    /// The pair to take in state `s`: the current policy, or a uniformly random action.
+    #[inline]
+    pub fn act<R: Rng + ?Sized>(&self, mdp: &Mdp, s: usize, rng: &mut R) -> usize {
+        match &self.policy {
+            Some(pi) => pi.sample(s, rng),
+            None => uniform_pair(mdp, s, rng),
+        }
+    }
+}
+
+/// A uniformly random available pair of state `s`.
+#[inline]
+pub fn uniform_pair<R: Rng + ?Sized>(mdp: &Mdp, s: usize, rng: &mut R) -> usize {
+    let r = mdp.pairs(s);
+    if r.len() == 1 {
+        r.start
+    } else {
+        r.start + rng.random_range(0..r.len())
+    }
+}
+
+#[cfg(test)]
+mod tests;
