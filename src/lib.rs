@@ -16,9 +16,12 @@
 //! * [`seeding`]: reproducible seeds for every random choice.
 
 pub mod advisor;
+pub mod baselines;
 pub mod domains;
 pub mod grand_teacher;
 pub mod mdp;
+pub mod measures;
+pub mod mixing;
 pub mod policies;
 pub mod regal;
 pub mod seeding;
