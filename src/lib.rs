@@ -6,16 +6,30 @@
 //! * [`domains`]: the combination lock, the four-rooms grid world and Block Dude;
 //! * [`solver`]: the exact average-reward solver (relative value iteration, policy gains);
 //! * [`policies`]: teacher policies (optimal, worst, random, epsilon, from a file);
+//! * [`advisor`]: the seam to the teachers ([`advisor::Advisor`]) and in-process teachers;
+//! * [`grand_teacher`]: the majority vote of the teachers, built online or offline;
+//! * [`regal`]: the student's own learner, REGAL.C as span-constrained extended value iteration;
+//! * [`mixing`]: the paper's mixing loop (Algorithm 3), steppable and checkpointable;
+//! * [`baselines`]: the optimal policy, REGAL.C alone, RLPA, policy reuse, budgeted advising;
+//! * [`measures`]: rewards, regret, the regret ratio with its empirical-Bernstein interval;
+//! * [`seeding`]: reproducible seeds for every random choice;
 //! * [`proto`]: the generated gRPC code of the `advice.v1` teacher protocol;
 //! * [`ledger`]: the teacher's durable, group-committed per-student budget ledger;
 //! * [`service`]: the teacher gRPC server, its configuration, metrics and client helpers;
 //! * [`plot`]: SVG and PNG figures.
 
+pub mod advisor;
+pub mod baselines;
 pub mod domains;
+pub mod grand_teacher;
 pub mod ledger;
 pub mod mdp;
+pub mod measures;
+pub mod mixing;
 pub mod plot;
 pub mod policies;
 pub mod proto;
+pub mod regal;
+pub mod seeding;
 pub mod service;
 pub mod solver;
