@@ -18,6 +18,7 @@
 pub mod advisor;
 pub mod baselines;
 pub mod domains;
+pub mod experiment;
 pub mod grand_teacher;
 pub mod mdp;
 pub mod measures;
