@@ -13,17 +13,25 @@
 //! * [`baselines`]: the optimal policy, REGAL.C alone, RLPA, policy reuse, budgeted advising;
 //! * [`measures`]: rewards, regret, the regret ratio with its empirical-Bernstein interval;
 //! * [`experiment`]: the library side of `experiment run` (method dispatch, tables, CSV);
-//! * [`seeding`]: reproducible seeds for every random choice.
+//! * [`seeding`]: reproducible seeds for every random choice;
+//! * [`proto`]: the generated gRPC code of the `advice.v1` teacher protocol;
+//! * [`ledger`]: the teacher's durable, group-committed per-student budget ledger;
+//! * [`service`]: the teacher gRPC server, its configuration, metrics and client helpers;
+//! * [`plot`]: SVG and PNG figures.
 
 pub mod advisor;
 pub mod baselines;
 pub mod domains;
 pub mod experiment;
 pub mod grand_teacher;
+pub mod ledger;
 pub mod mdp;
 pub mod measures;
 pub mod mixing;
+pub mod plot;
 pub mod policies;
+pub mod proto;
 pub mod regal;
 pub mod seeding;
+pub mod service;
 pub mod solver;
