@@ -129,7 +129,7 @@ struct Teacher {
 
 /// The outcome of one teacher's query within a round.
 enum Outcome {
-    Answer { action: usize, charged: bool, policy: Option<String> },
+    Answer { action: usize, charged: bool },
     Exhausted,
     /// A final refusal (fingerprint, credentials, bad request).
     Refused(String),
@@ -260,8 +260,9 @@ impl RemoteAdvisor {
         self.teachers.iter().filter(|t| t.status.alive).count()
     }
 
-    /// Query one teacher for `state`, retrying UNAVAILABLE with backoff until `deadline`.
-    fn query(&self, i: usize, state: usize) -> impl std::future::Future<Output = (usize, Outcome)> {
+    /// Query one teacher for `state`, retrying UNAVAILABLE with backoff (the round's deadline
+    /// bounds it). A teacher not yet verified is described first; its new client comes back.
+    fn query(&self, i: usize, state: usize) -> impl std::future::Future<Output = (usize, Option<(Client, String)>, Outcome)> {
         let needs_describe = !self.teachers[i].status.verified;
         let describe = needs_describe.then(|| self.describe(i));
         let client = self.teachers[i].client.clone();
@@ -272,14 +273,14 @@ impl RemoteAdvisor {
         };
         let (retries, backoff) = (self.options.retries, self.options.backoff);
         async move {
-            let (mut client, policy) = match (describe, client) {
+            let (mut client, described) = match (describe, client) {
                 (Some(d), _) => match d.await {
-                    Ok((c, policy)) => (c, Some(policy)),
-                    Err(DescribeFailure::Fatal(e)) => return (i, Outcome::Refused(e.to_string())),
-                    Err(DescribeFailure::Down(m)) => return (i, Outcome::Failed(m)),
+                    Ok((c, policy)) => (c.clone(), Some((c, policy))),
+                    Err(DescribeFailure::Fatal(e)) => return (i, None, Outcome::Refused(e.to_string())),
+                    Err(DescribeFailure::Down(m)) => return (i, None, Outcome::Failed(m)),
                 },
                 (None, Some(c)) => (c, None),
-                (None, None) => return (i, Outcome::Failed("not connected".into())),
+                (None, None) => return (i, None, Outcome::Failed("not connected".into())),
             };
             let mut delay = backoff;
             let mut attempt = 0;
@@ -287,19 +288,19 @@ impl RemoteAdvisor {
                 match client.advise(request.clone()).await {
                     Ok(r) => {
                         let r = r.into_inner();
-                        return (i, Outcome::Answer { action: r.action as usize, charged: r.charged, policy });
+                        return (i, described, Outcome::Answer { action: r.action as usize, charged: r.charged });
                     }
                     Err(s) => match s.code() {
-                        Code::ResourceExhausted => return (i, Outcome::Exhausted),
+                        Code::ResourceExhausted => return (i, described, Outcome::Exhausted),
                         Code::Unavailable | Code::Unknown | Code::Internal if attempt < retries => {
                             attempt += 1;
                             tokio::time::sleep(delay).await;
                             delay *= 2;
                         }
                         Code::Unavailable | Code::Unknown | Code::Internal => {
-                            return (i, Outcome::Failed(format!("{}: {}", s.code(), s.message())))
+                            return (i, described, Outcome::Failed(format!("{}: {}", s.code(), s.message())))
                         }
-                        _ => return (i, Outcome::Refused(format!("{}: {}", s.code(), s.message()))),
+                        _ => return (i, described, Outcome::Refused(format!("{}: {}", s.code(), s.message()))),
                     },
                 }
             }
@@ -328,7 +329,13 @@ impl RemoteAdvisor {
         let mut outcomes = Vec::with_capacity(outstanding);
         while outstanding > 0 {
             let next = tokio::time::timeout_at(deadline, pending.next()).await;
-            let Ok(Some((i, outcome))) = next else { break };
+            let Ok(Some((i, described, outcome))) = next else { break };
+            if let Some((client, policy)) = described {
+                let t = &mut self.teachers[i];
+                t.client = Some(client);
+                t.status.policy = Some(policy);
+                t.status.verified = true;
+            }
             outstanding -= 1;
             if let Outcome::Answer { action, .. } = outcome {
                 *votes.entry(action).or_default() += 1;
@@ -343,11 +350,7 @@ impl RemoteAdvisor {
         for (i, outcome) in outcomes {
             let t = &mut self.teachers[i];
             replies[i] = Some(match outcome {
-                Outcome::Answer { action, charged, policy } => {
-                    if let Some(p) = policy {
-                        t.status.policy = Some(p);
-                        t.status.verified = true;
-                    }
+                Outcome::Answer { action, charged } => {
                     t.status.alive = true;
                     t.status.answers += 1;
                     t.consecutive_failures = 0;
