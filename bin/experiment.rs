@@ -27,6 +27,9 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The networked demo (the default): teacher servers on loopback, students over gRPC, a
+    /// results table beside REGAL.C alone and lambda*, and plots.
+    Demo(DemoArgs),
     /// List domains with |S|, |A|, (s,a) pairs, optimal gain and span.
     Domains {
         /// Domain specs to list (default: the three built-in domains).
@@ -69,6 +72,65 @@ enum Command {
         #[arg(long, short)]
         out: Option<PathBuf>,
     },
+}
+
+/// Settings of the demo.
+#[derive(Parser)]
+struct DemoArgs {
+    /// The task.
+    #[arg(long, default_value = "grid-world")]
+    domain: String,
+    /// Number of teacher servers.
+    #[arg(long, default_value_t = 10)]
+    teachers: usize,
+    /// The teachers' policy: optimal, worst, random:<seed>, epsilon:<e>, file:<path>.
+    #[arg(long, default_value = "optimal")]
+    policy: String,
+    /// Trials (one student each).
+    #[arg(long, default_value_t = 5)]
+    trials: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Iterations per student.
+    #[arg(long, default_value_t = 10)]
+    iterations: usize,
+    /// Steps per iteration.
+    #[arg(long, default_value_t = 200)]
+    steps: u64,
+    /// beta schedule.
+    #[arg(long, default_value = "exp:0.5")]
+    beta: String,
+    /// Output folder.
+    #[arg(long, default_value = "demo-results")]
+    out: PathBuf,
+}
+
+impl Default for DemoArgs {
+    fn default() -> Self {
+        DemoArgs::parse_from(["demo"])
+    }
+}
+
+fn demo(args: DemoArgs) -> Result<()> {
+    let options = policy_advice::demo::DemoOptions {
+        domain: args.domain,
+        teachers: args.teachers,
+        policy: args.policy.parse()?,
+        trials: args.trials,
+        seed: args.seed,
+        iterations: args.iterations,
+        steps: args.steps,
+        beta: args.beta,
+        out: args.out,
+        progress: true,
+    };
+    let report = tokio::runtime::Runtime::new()?.block_on(policy_advice::demo::run(options))?;
+    println!("{}", report.table);
+    for f in &report.files {
+        println!("wrote {}", f.display());
+    }
+    Ok(())
 }
 
 /// Which task to work on.
@@ -170,8 +232,9 @@ fn domains_table(specs: &[String], as_json: bool) -> Result<()> {
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
-    let command = cli.command.unwrap_or(Command::Domains { domains: Vec::new(), json: false });
+    let command = cli.command.unwrap_or_else(|| Command::Demo(DemoArgs::default()));
     match command {
+        Command::Demo(args) => demo(args),
         Command::Domains { domains, json } => domains_table(&domains, json),
         Command::Export { domain, out } => {
             let m = domains::load(&domain).with_context(|| format!("domain {domain:?}"))?;

@@ -14,15 +14,19 @@
 //! * [`measures`]: rewards, regret, the regret ratio with its empirical-Bernstein interval;
 //! * [`experiment`]: the library side of `experiment run` (method dispatch, tables, CSV);
 //! * [`student`]: the student daemon: live teachers over gRPC, checkpoints, status, outputs;
+//! * [`demo`]: the networked demo of `cargo run --release`;
 //! * [`seeding`]: reproducible seeds for every random choice;
 //! * [`proto`]: the generated gRPC code of the `advice.v1` teacher protocol;
 //! * [`ledger`]: the teacher's durable, group-committed per-student budget ledger;
 //! * [`service`]: the teacher gRPC server, its configuration, metrics and client helpers;
 //! * [`plot`]: SVG and PNG figures;
-//! * [`http`]: the small HTTP endpoints (metrics, status).
+//! * [`http`]: the small HTTP endpoints (metrics, status);
+//! * [`cli_config`]: TOML config files for the command-line tools.
 
 pub mod advisor;
 pub mod baselines;
+pub mod cli_config;
+pub mod demo;
 pub mod domains;
 pub mod experiment;
 pub mod grand_teacher;

@@ -34,7 +34,7 @@ use crate::mixing::{BetaSchedule, Construction, MixMode, MixingConfig, MixingErr
 use crate::policies::PolicyError;
 use crate::regal::{RegalConfig, RegalError, RewardModel};
 use crate::seeding;
-use crate::solver::{solve, SolveOptions, Solution, SolverError};
+use crate::solver::{solve, Solution, SolveOptions, SolverError};
 use std::fmt;
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -261,14 +261,20 @@ impl Experiment {
         }
         let beta: BetaSchedule = args.beta.parse()?;
         let mix: MixMode = args.mix.parse()?;
-        let tie: TieRule = args.tie.parse().map_err(|e: crate::grand_teacher::GrandTeacherError| invalid("tie", e.to_string()))?;
+        let tie: TieRule =
+            args.tie.parse().map_err(|e: crate::grand_teacher::GrandTeacherError| invalid("tie", e.to_string()))?;
         let rewards: RewardModel = args.rewards.parse()?;
         let construction = match args.grand_teacher.as_str() {
             "online" => Construction::Online,
             "offline" => Construction::Offline { max_steps: 10_000_000 },
             other => match other.strip_prefix("offline:").map(str::parse::<u64>) {
                 Some(Ok(max_steps)) => Construction::Offline { max_steps },
-                _ => return Err(invalid("grand-teacher", format!("{other:?}: expected online or offline[:<max-steps>]"))),
+                _ => {
+                    return Err(invalid(
+                        "grand-teacher",
+                        format!("{other:?}: expected online or offline[:<max-steps>]"),
+                    ))
+                }
             },
         };
         let regal = RegalConfig {
@@ -360,7 +366,8 @@ impl Experiment {
             Method::Optimal => drain(&mut OptimalRun::new(mdp, &self.solution, self.horizon(), seed)),
             Method::Rlpa => {
                 let config = RlpaConfig { delta: self.mixing.regal.delta, ..RlpaConfig::default() };
-                let mut run = RlpaRun::new(mdp, &policies, config, self.horizon(), seed).map_err(|m| invalid("teachers", m))?;
+                let mut run =
+                    RlpaRun::new(mdp, &policies, config, self.horizon(), seed).map_err(|m| invalid("teachers", m))?;
                 drain(&mut run);
             }
             Method::Advising(rule) => {

@@ -48,7 +48,9 @@ pub enum StudentError {
         message: String,
     },
     /// The checkpoint does not belong to this run.
-    #[error("{path}: the checkpoint was written by a different run ({message}); use another --out or the same settings")]
+    #[error(
+        "{path}: the checkpoint was written by a different run ({message}); use another --out or the same settings"
+    )]
     Checkpoint {
         /// The checkpoint file.
         path: String,
@@ -248,7 +250,10 @@ where
             return Err(StudentError::Checkpoint { path: shown, message: format!("format version {}", cp.version) });
         }
         if cp.key != key {
-            return Err(StudentError::Checkpoint { path: shown, message: format!("it has {}, this run has {key}", cp.key) });
+            return Err(StudentError::Checkpoint {
+                path: shown,
+                message: format!("it has {}, this run has {key}", cp.key),
+            });
         }
         let run = MixingRun::from_json(Arc::clone(&mdp), &cp.run.to_string())?;
         tracing::info!(iterations_done = run.iterations_done(), "resuming from checkpoint");
@@ -257,7 +262,8 @@ where
         MixingRun::new(Arc::clone(&mdp), exp.mixing.clone(), seeding::trial_seed(args.seed, 0))?
     };
 
-    let advisor = RemoteAdvisor::connect(&config.teachers, mdp.name(), mdp.fingerprint(), config.remote.clone()).await?;
+    let advisor =
+        RemoteAdvisor::connect(&config.teachers, mdp.name(), mdp.fingerprint(), config.remote.clone()).await?;
     exp.teachers = group_label(&advisor.status());
     tracing::info!(teachers = %exp.teachers, alive = advisor.alive(), "connected to teachers");
 
@@ -317,10 +323,7 @@ where
             bar.set_position(record.cumulative_steps);
             bar.set_message(format!(
                 "iteration {} avg reward {:.4} (lambda* {:.4}) teachers alive {}",
-                record.iteration,
-                record.average_reward,
-                s.lambda_star,
-                s.teachers_alive
+                record.iteration, record.average_reward, s.lambda_star, s.teachers_alive
             ));
             *shared.lock().expect("status lock") = s.clone();
             on_iteration(&s);

@@ -129,7 +129,10 @@ struct Teacher {
 
 /// The outcome of one teacher's query within a round.
 enum Outcome {
-    Answer { action: usize, charged: bool },
+    Answer {
+        action: usize,
+        charged: bool,
+    },
     Exhausted,
     /// A final refusal (fingerprint, credentials, bad request).
     Refused(String),
@@ -262,7 +265,11 @@ impl RemoteAdvisor {
 
     /// Query one teacher for `state`, retrying UNAVAILABLE with backoff (the round's deadline
     /// bounds it). A teacher not yet verified is described first; its new client comes back.
-    fn query(&self, i: usize, state: usize) -> impl std::future::Future<Output = (usize, Option<(Client, String)>, Outcome)> {
+    fn query(
+        &self,
+        i: usize,
+        state: usize,
+    ) -> impl std::future::Future<Output = (usize, Option<(Client, String)>, Outcome)> {
         let needs_describe = !self.teachers[i].status.verified;
         let describe = needs_describe.then(|| self.describe(i));
         let client = self.teachers[i].client.clone();
@@ -375,7 +382,8 @@ impl RemoteAdvisor {
                     t.status.alive = false;
                     t.status.failures += 1;
                     t.consecutive_failures += 1;
-                    let cooldown = (self.options.backoff * 2u32.saturating_pow(t.consecutive_failures)).min(MAX_COOLDOWN);
+                    let cooldown =
+                        (self.options.backoff * 2u32.saturating_pow(t.consecutive_failures)).min(MAX_COOLDOWN);
                     t.down_until = Some(Instant::now() + cooldown);
                     t.status.last_error = Some(message.clone());
                     Reply::Unavailable(message)

@@ -1,0 +1,273 @@
+//! `student`: the student daemon. Connects to live teacher servers, builds the online grand
+//! teacher from their majority vote and runs the REGAL.C mixing loop (Algorithm 3) locally.
+//! A thin clap wrapper around `policy_advice::student`.
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, CommandFactory, Parser, Subcommand};
+use policy_advice::experiment::RunArgs;
+use policy_advice::service::client::ClientTls;
+use policy_advice::student::remote::RemoteOptions;
+use policy_advice::student::{self, StudentConfig};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+#[derive(Parser)]
+#[command(
+    name = "student",
+    version,
+    about = "The student daemon: majority-votes live teachers over gRPC and learns with the REGAL.C mixing loop",
+    args_override_self = true
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Learn on a task with advice from teacher servers; writes curve.csv, curve.json,
+    /// grand_teacher.json, summary.json and checkpoint.json into --out.
+    Run(Box<RunCommand>),
+    /// Print a running student's status (GET /status on its --status address) as JSON.
+    Status {
+        /// The student's status address, for example 127.0.0.1:7070.
+        #[arg(long)]
+        addr: SocketAddr,
+    },
+}
+
+#[derive(Args)]
+#[command(args_override_self = true)]
+struct RunCommand {
+    /// Read flags from a TOML file (keys are the long flag names: `domain = "grid-world"`,
+    /// `teacher = ["http://127.0.0.1:50051"]`); flags on the command line win over the file.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// The task: combination-lock[:n=..], grid-world[:map=..,p=..], block-dude, mdp:<file.json>.
+    /// Every teacher must serve the same task (fingerprints are compared).
+    #[arg(long, env = "STUDENT_DOMAIN")]
+    domain: String,
+    /// A teacher's address (http://host:port or https://host:port); repeat for each teacher.
+    #[arg(long = "teacher", value_name = "URL", env = "STUDENT_TEACHERS", value_delimiter = ',')]
+    teachers: Vec<String>,
+    /// A file with one teacher address per line (`#` starts a comment).
+    #[arg(long, value_name = "FILE")]
+    teachers_file: Option<PathBuf>,
+    /// ours (the mixing loop) or reuse:<psi> (probabilistic policy reuse).
+    #[arg(long, default_value = "ours")]
+    method: String,
+    /// beta schedule: exp:<p>, linear:<k>, const:<b>, list:<b1>,<b2>,..., none.
+    #[arg(long, default_value = "exp:0.5")]
+    beta: String,
+    /// per-step or per-iteration mixing.
+    #[arg(long, default_value = "per-step")]
+    mix: String,
+    /// Iterations m.
+    #[arg(long, default_value_t = 10)]
+    iterations: usize,
+    /// Steps per iteration T_i.
+    #[arg(long, default_value_t = 200)]
+    steps: u64,
+    /// Seed of every random choice of the run.
+    #[arg(long, default_value_t = 0, env = "STUDENT_SEED")]
+    seed: u64,
+    /// REGAL.C's confidence parameter delta.
+    #[arg(long, default_value_t = 0.8)]
+    delta: f64,
+    /// REGAL.C's span bound H (task reward units).
+    #[arg(long = "span-bound", default_value_t = 1000.0)]
+    span_bound: f64,
+    /// Scale of the confidence radius (1 = the paper's).
+    #[arg(long = "confidence-scale", default_value_t = 1.0)]
+    confidence_scale: f64,
+    /// Tie rule of the vote: lowest, first-teacher, random:<seed>.
+    #[arg(long, default_value = "lowest")]
+    tie: String,
+    /// Votes needed for advice.
+    #[arg(long, default_value_t = 1)]
+    quorum: usize,
+    /// known or estimated rewards.
+    #[arg(long, default_value = "known")]
+    rewards: String,
+    /// Output folder.
+    #[arg(long, default_value = "student-run", env = "STUDENT_OUT")]
+    out: PathBuf,
+    /// Continue the run whose checkpoint is in --out.
+    #[arg(long)]
+    resume: bool,
+    /// The student id sent to the teachers (teachers with tokens take it from the token).
+    #[arg(long, default_value = "student", env = "STUDENT_ID")]
+    student_id: String,
+    /// Bearer token for teachers that require one.
+    #[arg(long, env = "STUDENT_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// CA certificate (PEM) for https:// teachers.
+    #[arg(long, value_name = "FILE")]
+    tls_ca: Option<PathBuf>,
+    /// Client certificate (PEM) for mutual TLS.
+    #[arg(long, value_name = "FILE", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// Client key (PEM) for mutual TLS.
+    #[arg(long, value_name = "FILE", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// Server name to verify when it differs from the address's host.
+    #[arg(long)]
+    tls_domain: Option<String>,
+    /// Per-round deadline in milliseconds: replies after it do not vote.
+    #[arg(long, default_value_t = 500)]
+    deadline_ms: u64,
+    /// Retries of a query that failed with UNAVAILABLE, within the round.
+    #[arg(long, default_value_t = 3)]
+    retries: u32,
+    /// Wait for every reply (up to the deadline) even when the vote is already decided.
+    #[arg(long)]
+    no_early_close: bool,
+    /// Serve GET /status (JSON) on this address, for example 127.0.0.1:7070.
+    #[arg(long, value_name = "ADDR")]
+    status: Option<SocketAddr>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+fn read(path: &PathBuf) -> Result<Vec<u8>> {
+    std::fs::read(path).with_context(|| format!("reading {}", path.display()))
+}
+
+impl RunCommand {
+    fn teachers(&self) -> Result<Vec<String>> {
+        let mut all = self.teachers.clone();
+        if let Some(path) = &self.teachers_file {
+            let text = std::fs::read_to_string(path).with_context(|| format!("teachers file {}", path.display()))?;
+            for line in text.lines() {
+                let line = line.split('#').next().unwrap_or("").trim();
+                if !line.is_empty() {
+                    all.push(line.to_string());
+                }
+            }
+        }
+        if all.is_empty() {
+            bail!("no teachers: give --teacher <URL> (repeatable) or --teachers-file <FILE>");
+        }
+        Ok(all)
+    }
+
+    fn config(&self) -> Result<StudentConfig> {
+        let learner = RunArgs {
+            domain: self.domain.clone(),
+            teachers: String::new(),
+            method: self.method.clone(),
+            trials: 1,
+            seed: self.seed,
+            beta: self.beta.clone(),
+            mix: self.mix.clone(),
+            iterations: self.iterations,
+            steps: self.steps,
+            delta: self.delta,
+            span_bound: self.span_bound,
+            confidence_scale: self.confidence_scale,
+            budget: "states".into(),
+            tie: self.tie.clone(),
+            quorum: self.quorum,
+            rewards: self.rewards.clone(),
+            grand_teacher: "online".into(),
+            csv: None,
+            jobs: 1,
+            quiet: true,
+        };
+        let tls = if self.tls_ca.is_some() || self.tls_cert.is_some() || self.tls_domain.is_some() {
+            Some(ClientTls {
+                ca: self.tls_ca.as_ref().map(read).transpose()?,
+                identity: match (&self.tls_cert, &self.tls_key) {
+                    (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
+                    _ => None,
+                },
+                domain: self.tls_domain.clone(),
+            })
+        } else {
+            None
+        };
+        Ok(StudentConfig {
+            learner,
+            teachers: self.teachers()?,
+            remote: RemoteOptions {
+                student_id: self.student_id.clone(),
+                token: self.token.clone(),
+                tls,
+                deadline: Duration::from_millis(self.deadline_ms),
+                retries: self.retries,
+                early_close: !self.no_early_close,
+                ..RemoteOptions::default()
+            },
+            out: self.out.clone(),
+            resume: self.resume,
+            status: self.status,
+            progress: !self.quiet,
+        })
+    }
+}
+
+async fn run(cmd: RunCommand) -> Result<()> {
+    let config = cmd.config()?;
+    let out = config.out.clone();
+    let work = student::run(config, |s| {
+        eprintln!(
+            "iteration {}/{} done: average reward {:.4} (lambda* {:.4}), regret {:.1}, teachers alive {}, checkpoint written",
+            s.iteration, s.iterations, s.last_average_reward, s.lambda_star, s.cumulative_regret, s.teachers_alive
+        );
+    });
+    tokio::select! {
+        r = work => {
+            let report = r?;
+            println!("{}", report.csv.trim_end());
+            eprintln!("results in {}", out.display());
+            Ok(())
+        }
+        _ = shutdown_signal() => {
+            eprintln!("interrupted; the last iteration's checkpoint is in {}: continue with --resume", out.display());
+            std::process::exit(130);
+        }
+    }
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .expect("installing a SIGTERM handler");
+        tokio::select! {
+            _ = ctrl_c => {}
+            _ = term.recv() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = ctrl_c.await;
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "policy_advice=warn".into()),
+        )
+        .init();
+    let argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
+    let run_cmd = Cli::command().find_subcommand("run").cloned().expect("run is a subcommand");
+    let argv = if argv.get(1).is_some_and(|a| a == "run") {
+        policy_advice::cli_config::expand(argv, 2, &run_cmd)?
+    } else {
+        argv
+    };
+    let cli = Cli::parse_from(argv);
+    let runtime = tokio::runtime::Runtime::new()?;
+    match cli.command {
+        Command::Run(cmd) => runtime.block_on(run(*cmd)),
+        Command::Status { addr } => {
+            let body = runtime.block_on(policy_advice::http::get(addr, "/status"))?;
+            print!("{body}");
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,286 @@
+//! The networked demo behind `cargo run --release`: teacher servers on loopback ports, students
+//! learning from them over gRPC, and a results table and plot beside REGAL.C alone and lambda*.
+//!
+//! Every teacher is a real gRPC server ([`crate::service::serve`]) on its own `127.0.0.1:0`
+//! port with its own durable ledger; every trial is a real student ([`crate::student::run`])
+//! with its own student id (so its budgets are its own) and output folder. REGAL.C alone runs
+//! in-process on the same trial seeds for comparison.
+
+use crate::experiment::csv::to_csv;
+use crate::experiment::{Experiment, RunArgs};
+use crate::measures::IterationRecord;
+use crate::plot::{self, Panel, Series};
+use crate::policies::PolicyKind;
+use crate::service::{self, TeacherConfig};
+use crate::student::{self, remote::RemoteOptions, StudentConfig, StudentError};
+use std::fmt::Write as _;
+use std::path::PathBuf;
+
+/// Errors of the demo.
+#[derive(Debug, thiserror::Error)]
+pub enum DemoError {
+    /// A teacher could not start.
+    #[error("teacher {index}: {message}")]
+    Teacher {
+        /// Which teacher.
+        index: usize,
+        /// What failed.
+        message: String,
+    },
+    /// A student failed.
+    #[error("student (trial {trial}): {source}")]
+    Student {
+        /// Which trial.
+        trial: usize,
+        /// What failed.
+        source: StudentError,
+    },
+    /// The baseline or the output failed.
+    #[error("{0}")]
+    Other(String),
+}
+
+/// Settings of the demo.
+#[derive(Clone, Debug)]
+pub struct DemoOptions {
+    /// The task.
+    pub domain: String,
+    /// Number of teacher servers.
+    pub teachers: usize,
+    /// Their policy.
+    pub policy: PolicyKind,
+    /// Trials (one student each).
+    pub trials: usize,
+    /// Seed of the experiment.
+    pub seed: u64,
+    /// Iterations per student.
+    pub iterations: usize,
+    /// Steps per iteration.
+    pub steps: u64,
+    /// beta schedule.
+    pub beta: String,
+    /// Output folder.
+    pub out: PathBuf,
+    /// Progress bars.
+    pub progress: bool,
+}
+
+impl Default for DemoOptions {
+    fn default() -> Self {
+        DemoOptions {
+            domain: "grid-world".into(),
+            teachers: 10,
+            policy: PolicyKind::Optimal,
+            trials: 5,
+            seed: 1,
+            iterations: 10,
+            steps: 200,
+            beta: "exp:0.5".into(),
+            out: PathBuf::from("demo-results"),
+            progress: true,
+        }
+    }
+}
+
+/// What the demo produced.
+#[derive(Clone, Debug)]
+pub struct DemoReport {
+    /// The per-iteration table (mean over trials).
+    pub table: String,
+    /// Files written.
+    pub files: Vec<PathBuf>,
+    /// The teachers' addresses.
+    pub addresses: Vec<String>,
+}
+
+fn learner(o: &DemoOptions, method: &str) -> RunArgs {
+    RunArgs {
+        domain: o.domain.clone(),
+        teachers: format!("{}:{}", o.policy, o.teachers),
+        method: method.into(),
+        trials: o.trials,
+        seed: o.seed,
+        beta: o.beta.clone(),
+        mix: "per-step".into(),
+        iterations: o.iterations,
+        steps: o.steps,
+        delta: 0.8,
+        span_bound: 1000.0,
+        confidence_scale: 1.0,
+        budget: "states".into(),
+        tie: "lowest".into(),
+        quorum: 1,
+        rewards: "known".into(),
+        grand_teacher: "online".into(),
+        csv: None,
+        jobs: 1,
+        quiet: true,
+    }
+}
+
+fn mean(curves: &[Vec<IterationRecord>], i: usize, f: impl Fn(&IterationRecord) -> f64) -> f64 {
+    curves.iter().map(|c| f(&c[i])).sum::<f64>() / curves.len() as f64
+}
+
+fn stderr(curves: &[Vec<IterationRecord>], i: usize, f: impl Fn(&IterationRecord) -> f64) -> f64 {
+    let n = curves.len() as f64;
+    if n < 2.0 {
+        return 0.0;
+    }
+    let m = mean(curves, i, &f);
+    let var = curves.iter().map(|c| (f(&c[i]) - m).powi(2)).sum::<f64>() / (n - 1.0);
+    (var / n).sqrt()
+}
+
+/// Run the demo: start the teachers, run the students, compare, write and plot.
+pub async fn run(o: DemoOptions) -> Result<DemoReport, DemoError> {
+    let other = |e: &dyn std::fmt::Display| DemoError::Other(e.to_string());
+    let ledgers = o.out.join("ledgers");
+    // A demo starts from fresh ledgers and student folders, so reruns give the same numbers.
+    let _ = std::fs::remove_dir_all(&ledgers);
+    std::fs::create_dir_all(&ledgers).map_err(|e| other(&e))?;
+
+    let mut stops = Vec::new();
+    let mut servers = Vec::new();
+    let mut addresses = Vec::new();
+    for index in 0..o.teachers {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .map_err(|e| DemoError::Teacher { index, message: e.to_string() })?;
+        let addr = listener.local_addr().map_err(|e| DemoError::Teacher { index, message: e.to_string() })?;
+        addresses.push(format!("http://{addr}"));
+        let config =
+            TeacherConfig::new(o.domain.clone(), o.policy.clone(), ledgers.join(format!("teacher-{index}.redb")));
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        stops.push(tx);
+        servers.push(tokio::spawn(service::serve(listener, config, async {
+            let _ = rx.await;
+        })));
+    }
+    eprintln!(
+        "{} {} teachers serving {} on {} ... {}",
+        o.teachers,
+        o.policy,
+        o.domain,
+        addresses[0],
+        addresses[addresses.len() - 1]
+    );
+
+    let mut curves = Vec::with_capacity(o.trials);
+    let mut result = Ok(());
+    for trial in 0..o.trials {
+        let out = o.out.join(format!("student-{trial}"));
+        let _ = std::fs::remove_dir_all(&out);
+        let mut args = learner(&o, "ours");
+        args.seed = crate::seeding::trial_seed(o.seed, trial as u64);
+        let config = StudentConfig {
+            learner: args,
+            teachers: addresses.clone(),
+            remote: RemoteOptions { student_id: format!("demo-student-{trial}"), ..RemoteOptions::default() },
+            out,
+            resume: false,
+            status: None,
+            progress: o.progress,
+        };
+        match student::run(config, |_| {}).await {
+            Ok(report) => {
+                eprintln!(
+                    "trial {}: final average reward {:.4}, regret {:.1}, {} teachers alive",
+                    trial,
+                    report.status.last_average_reward,
+                    report.status.cumulative_regret,
+                    report.status.teachers_alive
+                );
+                curves.push(report.records);
+            }
+            Err(source) => {
+                result = Err(DemoError::Student { trial, source });
+                break;
+            }
+        }
+    }
+    for tx in stops {
+        let _ = tx.send(());
+    }
+    for (index, s) in servers.into_iter().enumerate() {
+        match s.await {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => return Err(DemoError::Teacher { index, message: e.to_string() }),
+            Err(e) => return Err(DemoError::Teacher { index, message: e.to_string() }),
+        }
+    }
+    result?;
+
+    // REGAL.C alone on the same trial seeds, in-process.
+    let regal_exp = Experiment::from_args(&learner(&o, "regal")).map_err(|e| other(&e))?;
+    let regal = regal_exp.run_trials().map_err(|e| other(&e))?;
+    let mut ours_exp = Experiment::from_args(&learner(&o, "ours")).map_err(|e| other(&e))?;
+    ours_exp.teachers = format!("grpc:{}:{}", o.policy, o.teachers);
+    let lambda = ours_exp.lambda_star();
+
+    let mut files = Vec::new();
+    let csv = o.out.join("curve.csv");
+    let text = to_csv(&ours_exp, &curves) + to_csv(&regal_exp, &regal).split_once('\n').map_or("", |(_, rows)| rows);
+    std::fs::write(&csv, text).map_err(|e| other(&e))?;
+    files.push(csv);
+
+    let mut table = String::new();
+    let _ = writeln!(
+        table,
+        "{} with {} {} teachers over gRPC, mean of {} trials (± standard error); lambda* = {:.4}",
+        o.domain, o.teachers, o.policy, o.trials, lambda
+    );
+    let _ = writeln!(
+        table,
+        "{:>4} {:>9} {:>18} {:>18} {:>9} {:>14} {:>14} {:>8}",
+        "iter", "beta", "ours avg reward", "REGAL.C avg reward", "lambda*", "ours regret", "REGAL.C regret", "advised"
+    );
+    let n = curves[0].len();
+    for i in 0..n {
+        let _ = writeln!(
+            table,
+            "{:>4} {:>9.5} {:>10.4} ± {:<5.3} {:>10.4} ± {:<5.3} {:>9.4} {:>14.1} {:>14.1} {:>8.1}",
+            i + 1,
+            curves[0][i].beta,
+            mean(&curves, i, |r| r.average_reward),
+            stderr(&curves, i, |r| r.average_reward),
+            mean(&regal, i, |r| r.average_reward),
+            stderr(&regal, i, |r| r.average_reward),
+            lambda,
+            mean(&curves, i, |r| r.regret(lambda)),
+            mean(&regal, i, |r| r.regret(lambda)),
+            mean(&curves, i, |r| r.advised_steps as f64),
+        );
+    }
+    let series = |label: &str, c: &[Vec<IterationRecord>], f: &dyn Fn(&IterationRecord) -> f64| Series {
+        label: label.into(),
+        x: (1..=n).map(|i| i as f64).collect(),
+        y: (0..n).map(|i| mean(c, i, f)).collect(),
+        err: Some((0..n).map(|i| stderr(c, i, f)).collect()),
+        dashed: false,
+    };
+    let avg = |r: &IterationRecord| r.average_reward;
+    let reg = |r: &IterationRecord| r.regret(lambda);
+    let panels = vec![
+        Panel {
+            title: format!("{}: average reward per iteration", o.domain),
+            x_label: "iteration".into(),
+            y_label: "average reward".into(),
+            series: vec![series("ours (gRPC teachers)", &curves, &avg), series("REGAL.C alone", &regal, &avg)],
+            hlines: vec![("lambda*".into(), lambda)],
+            ..Default::default()
+        },
+        Panel {
+            title: format!("{}: cumulative regret", o.domain),
+            x_label: "iteration".into(),
+            y_label: "lambda* T - R(T)".into(),
+            series: vec![series("ours (gRPC teachers)", &curves, &reg), series("REGAL.C alone", &regal, &reg)],
+            ..Default::default()
+        },
+    ];
+    files.extend(plot::render(&o.out.join("demo"), "policy-advice demo", &panels).map_err(|e| other(&e))?);
+    let table_path = o.out.join("table.txt");
+    std::fs::write(&table_path, &table).map_err(|e| other(&e))?;
+    files.push(table_path);
+    Ok(DemoReport { table, files, addresses })
+}
