@@ -168,7 +168,8 @@ fn run_key(args: &RunArgs) -> String {
 struct Checkpoint {
     version: u32,
     key: String,
-    run: serde_json::Value,
+    /// The run's own JSON, kept verbatim (its RNG state holds 128-bit integers).
+    run: Box<serde_json::value::RawValue>,
 }
 
 /// A label for the teacher group from what the teachers said about themselves:
@@ -255,7 +256,7 @@ where
                 message: format!("it has {}, this run has {key}", cp.key),
             });
         }
-        let run = MixingRun::from_json(Arc::clone(&mdp), &cp.run.to_string())?;
+        let run = MixingRun::from_json(Arc::clone(&mdp), cp.run.get())?;
         tracing::info!(iterations_done = run.iterations_done(), "resuming from checkpoint");
         run
     } else {
@@ -308,7 +309,7 @@ where
             let cp = Checkpoint {
                 version: CHECKPOINT_VERSION,
                 key: key.clone(),
-                run: serde_json::from_str(&run.to_json()).expect("the run state is JSON"),
+                run: serde_json::value::RawValue::from_string(run.to_json()).expect("the run state is JSON"),
             };
             write_atomic(&checkpoint_path, &serde_json::to_string(&cp).expect("checkpoints serialise"))?;
             csv = write_curve(&exp, &run, &out)?;

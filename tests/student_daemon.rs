@@ -1,0 +1,331 @@
+//! The student daemon against real teacher servers on loopback: same result as in-process,
+//! teachers killed mid-run, all teachers down, a wrong fingerprint, budgets running out, and a
+//! student killed with SIGKILL and resumed to byte-identical output.
+
+use policy_advice::experiment::csv::to_csv;
+use policy_advice::experiment::{Experiment, RunArgs};
+use policy_advice::policies::PolicyKind;
+use policy_advice::service::{self, BudgetSpec, TeacherConfig};
+use policy_advice::student::remote::{RemoteError, RemoteOptions};
+use policy_advice::student::{self, StudentConfig, StudentError};
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::sync::oneshot;
+
+fn learner(domain: &str, seed: u64) -> RunArgs {
+    RunArgs {
+        domain: domain.into(),
+        teachers: "optimal:10".into(),
+        method: "ours".into(),
+        trials: 1,
+        seed,
+        beta: "exp:0.5".into(),
+        mix: "per-step".into(),
+        iterations: 6,
+        steps: 200,
+        delta: 0.8,
+        span_bound: 1000.0,
+        confidence_scale: 1.0,
+        budget: "states".into(),
+        tie: "lowest".into(),
+        quorum: 1,
+        rewards: "known".into(),
+        grand_teacher: "online".into(),
+        csv: None,
+        jobs: 1,
+        quiet: true,
+    }
+}
+
+/// In-process teacher servers on `127.0.0.1:0`; dropped at the end of the test.
+struct Teachers {
+    addrs: Vec<String>,
+    stops: Vec<oneshot::Sender<()>>,
+    tasks: Vec<tokio::task::JoinHandle<Result<(), service::ServeError>>>,
+}
+
+impl Teachers {
+    async fn start(n: usize, domain: &str, policy: PolicyKind, budget: BudgetSpec, dir: &Path) -> Teachers {
+        let mut t = Teachers { addrs: Vec::new(), stops: Vec::new(), tasks: Vec::new() };
+        for i in 0..n {
+            let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+            t.addrs.push(format!("http://{}", listener.local_addr().unwrap()));
+            let mut config = TeacherConfig::new(domain, policy.clone(), dir.join(format!("t{i}.redb")));
+            config.budget = budget.clone();
+            let (tx, rx) = oneshot::channel::<()>();
+            t.stops.push(tx);
+            t.tasks.push(tokio::spawn(service::serve(listener, config, async {
+                let _ = rx.await;
+            })));
+        }
+        t
+    }
+
+    async fn stop(self) {
+        for s in self.stops {
+            let _ = s.send(());
+        }
+        for t in self.tasks {
+            t.await.unwrap().unwrap();
+        }
+    }
+}
+
+fn config(args: RunArgs, teachers: &[String], out: &Path, early_close: bool) -> StudentConfig {
+    StudentConfig {
+        learner: args,
+        teachers: teachers.to_vec(),
+        remote: RemoteOptions {
+            student_id: format!("s-{}", out.file_name().unwrap().to_string_lossy()),
+            deadline: Duration::from_secs(5),
+            early_close,
+            ..RemoteOptions::default()
+        },
+        out: out.to_path_buf(),
+        resume: false,
+        status: None,
+        progress: false,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grpc_result_equals_in_process_result() {
+    let dir = tempfile::tempdir().unwrap();
+    let teachers = Teachers::start(10, "grid-world", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
+    let args = learner("grid-world", 11);
+    // Without early close every teacher votes in every round, exactly as in-process.
+    let report = student::run(config(args.clone(), &teachers.addrs, &dir.path().join("exact"), false), |_| {})
+        .await
+        .unwrap();
+    let exp = Experiment::from_args(&args).unwrap();
+    let local = exp.run_trial(0).unwrap();
+    assert_eq!(report.csv, to_csv(&exp, &[local.clone()]), "gRPC and in-process runs differ");
+    assert_eq!(std::fs::read_to_string(dir.path().join("exact/curve.csv")).unwrap(), report.csv);
+    for f in ["curve.json", "grand_teacher.json", "summary.json", "checkpoint.json"] {
+        assert!(dir.path().join("exact").join(f).exists(), "{f} missing");
+    }
+    // With early close (the default) the vote is the same, so the rewards are too.
+    let early = student::run(config(args, &teachers.addrs, &dir.path().join("early"), true), |_| {}).await.unwrap();
+    let rewards = |r: &[policy_advice::measures::IterationRecord]| r.iter().map(|x| x.total_reward).collect::<Vec<_>>();
+    assert_eq!(rewards(&early.records), rewards(&local));
+    assert_eq!(early.status.teachers_alive, 10);
+    teachers.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn wrong_fingerprint_is_refused_at_start_up() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = Teachers::start(2, "grid-world", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
+    let bad_dir = dir.path().join("bad");
+    std::fs::create_dir_all(&bad_dir).unwrap();
+    let bad = Teachers::start(1, "combination-lock", PolicyKind::Optimal, BudgetSpec::States, &bad_dir).await;
+    let mut addrs = good.addrs.clone();
+    addrs.push(bad.addrs[0].clone());
+    let err = student::run(config(learner("grid-world", 1), &addrs, &dir.path().join("out"), true), |_| {})
+        .await
+        .unwrap_err();
+    match &err {
+        StudentError::Remote(RemoteError::FingerprintMismatch { teacher, their_task, .. }) => {
+            assert_eq!(teacher, &bad.addrs[0]);
+            assert_eq!(their_task, "combination-lock:n=10");
+        }
+        other => panic!("expected a fingerprint mismatch, got {other}"),
+    }
+    assert!(err.to_string().contains(&bad.addrs[0]), "the message names the teacher: {err}");
+    good.stop().await;
+    bad.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn all_teachers_down_the_student_learns_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    // Ports that nobody listens on.
+    let mut addrs = Vec::new();
+    for _ in 0..3 {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        addrs.push(format!("http://{}", l.local_addr().unwrap()));
+    }
+    let report = student::run(config(learner("grid-world", 2), &addrs, &dir.path().join("out"), true), |_| {})
+        .await
+        .unwrap();
+    assert_eq!(report.records.len(), 6);
+    assert!(report.records.iter().all(|r| r.advised_steps == 0));
+    assert_eq!(report.status.teachers_alive, 0);
+    assert!(report.status.teachers.iter().all(|t| !t.alive && t.last_error.is_some()));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn budget_exhaustion_mid_run_is_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let teachers = Teachers::start(3, "grid-world", PolicyKind::Optimal, BudgetSpec::Fixed(5), dir.path()).await;
+    let report = student::run(config(learner("grid-world", 3), &teachers.addrs, &dir.path().join("out"), false), |_| {})
+        .await
+        .unwrap();
+    assert_eq!(report.records.len(), 6);
+    assert_eq!(report.status.budget_spent, vec![5, 5, 5]);
+    assert!(report.status.teachers.iter().all(|t| t.exhausted > 0 && t.alive), "{:?}", report.status.teachers);
+    let summary = std::fs::read_to_string(dir.path().join("out/summary.json")).unwrap();
+    assert!(summary.contains("\"exhausted\""));
+    teachers.stop().await;
+}
+
+/// A teacher process (the real binary) on `127.0.0.1:0`, killed when dropped.
+struct TeacherProcess {
+    child: Child,
+    addr: String,
+}
+
+impl TeacherProcess {
+    fn spawn(domain: &str, ledger: &Path) -> TeacherProcess {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_teacher"))
+            .args(["serve", "--domain", domain, "--policy", "optimal", "--listen", "127.0.0.1:0", "--ledger"])
+            .arg(ledger)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let mut line = String::new();
+        let mut stdout = BufReader::new(child.stdout.take().unwrap());
+        stdout.read_line(&mut line).unwrap();
+        // Keep draining its output so that the teacher never writes to a closed pipe.
+        std::thread::spawn(move || std::io::copy(&mut stdout, &mut std::io::sink()));
+        let addr = line.trim().strip_prefix("listening on ").expect("the teacher prints its address").to_string();
+        TeacherProcess { child, addr: format!("http://{addr}") }
+    }
+}
+
+impl Drop for TeacherProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn three_of_ten_teachers_killed_mid_run() {
+    let dir = tempfile::tempdir().unwrap();
+    // Block Dude has 781 states, so the student keeps meeting new states (and asking) all run.
+    let procs: Vec<TeacherProcess> =
+        (0..10).map(|i| TeacherProcess::spawn("block-dude", &dir.path().join(format!("t{i}.redb")))).collect();
+    let addrs: Vec<String> = procs.iter().map(|p| p.addr.clone()).collect();
+    let procs = Arc::new(Mutex::new(procs));
+    let votes_at_kill = Arc::new(Mutex::new(Vec::new()));
+    let (p, v) = (Arc::clone(&procs), Arc::clone(&votes_at_kill));
+    let mut args = learner("block-dude", 4);
+    args.iterations = 8;
+    args.beta = "const:0.5".into();
+    let report = student::run(config(args, &addrs, &dir.path().join("out"), false), move |s| {
+        if s.iteration == 1 {
+            let mut procs = p.lock().unwrap();
+            for t in procs.iter_mut().take(3) {
+                t.child.kill().unwrap(); // SIGKILL
+                t.child.wait().unwrap();
+            }
+            *v.lock().unwrap() = s.votes.clone();
+        }
+    })
+    .await
+    .unwrap();
+    assert_eq!(report.records.len(), 8, "the student finishes");
+    let before = votes_at_kill.lock().unwrap().clone();
+    for i in 0..10 {
+        if i < 3 {
+            assert_eq!(report.status.votes[i], before[i], "teacher {i} was killed: its votes stop");
+            assert!(!report.status.teachers[i].alive);
+            assert!(report.status.teachers[i].failures > 0);
+        } else {
+            assert!(report.status.votes[i] > before[i], "teacher {i} keeps voting: {:?} then {:?}; {:?}", before, report.status.votes, report.status.teachers[i]);
+            assert!(report.status.teachers[i].alive);
+        }
+    }
+    assert_eq!(report.status.teachers_alive, 7);
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("out/summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["teachers_alive"], 7);
+    assert_eq!(summary["teachers"][0]["alive"], false);
+}
+
+/// Run the student binary to the end and return its curve.
+fn student_cmd(addrs: &[String], out: &Path, id: &str, resume: bool) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_student"));
+    c.args(["run", "--domain", "grid-world", "--iterations", "40", "--steps", "400", "--seed", "9", "--quiet"])
+        .args(["--no-early-close", "--deadline-ms", "5000", "--student-id", id, "--out"])
+        .arg(out)
+        .arg("--teacher")
+        .arg(addrs.join(","));
+    if resume {
+        c.arg("--resume");
+    }
+    c
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn killed_student_resumes_to_identical_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let teachers = Teachers::start(5, "grid-world", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
+    let addrs = teachers.addrs.clone();
+    let d = dir.path().to_path_buf();
+    tokio::task::spawn_blocking(move || {
+        // Uninterrupted reference run.
+        let full = student_cmd(&addrs, &d.join("full"), "a", false).output().unwrap();
+        assert!(full.status.success(), "{}", String::from_utf8_lossy(&full.stderr));
+        // A run killed with SIGKILL once its second checkpoint is durable.
+        let mut child = student_cmd(&addrs, &d.join("crash"), "b", false).stderr(Stdio::piped()).stdout(Stdio::null()).spawn().unwrap();
+        let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+        loop {
+            let line = lines.next().expect("the student reports its iterations").unwrap();
+            if line.starts_with("iteration 2/") {
+                break;
+            }
+        }
+        child.kill().unwrap();
+        let status = child.wait().unwrap();
+        assert!(!status.success(), "the student was killed");
+        assert!(!d.join("crash/summary.json").exists(), "killed before the end");
+        // Without --resume the student refuses to overwrite the run.
+        let refused = student_cmd(&addrs, &d.join("crash"), "b", false).output().unwrap();
+        assert!(!refused.status.success());
+        assert!(String::from_utf8_lossy(&refused.stderr).contains("--resume"));
+        let resumed = student_cmd(&addrs, &d.join("crash"), "b", true).output().unwrap();
+        assert!(resumed.status.success(), "{}", String::from_utf8_lossy(&resumed.stderr));
+        let a = std::fs::read_to_string(d.join("full/curve.csv")).unwrap();
+        let b = std::fs::read_to_string(d.join("crash/curve.csv")).unwrap();
+        assert_eq!(a.lines().count(), 41);
+        assert_eq!(a, b, "resumed output differs from the uninterrupted run");
+    })
+    .await
+    .unwrap();
+    teachers.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn status_endpoint_reports_progress() {
+    let dir = tempfile::tempdir().unwrap();
+    let teachers = Teachers::start(2, "combination-lock", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
+    let probe = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = probe.local_addr().unwrap();
+    drop(probe);
+    let mut cfg = config(learner("combination-lock", 5), &teachers.addrs, &dir.path().join("out"), true);
+    cfg.status = Some(addr);
+    let seen = Arc::new(Mutex::new(None));
+    let s2 = Arc::clone(&seen);
+    let handle = tokio::runtime::Handle::current();
+    let report = student::run(cfg, move |s| {
+        if s.iteration == 3 {
+            let body = handle.block_on(policy_advice::http::get(addr, "/status")).unwrap();
+            *s2.lock().unwrap() = Some(body);
+        }
+    })
+    .await
+    .unwrap();
+    let body = seen.lock().unwrap().clone().expect("status fetched during the run");
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(v["iteration"], 3);
+    assert_eq!(v["teachers_alive"], 2);
+    assert_eq!(v["votes"].as_array().unwrap().len(), 2);
+    assert!(report.status.done);
+    teachers.stop().await;
+}
