@@ -1,0 +1,177 @@
+//! Helpers shared by the teacher's integration tests: in-process teachers on 127.0.0.1:0,
+//! the real `teacher` binary as a child process, and test certificates.
+#![allow(dead_code)]
+
+use policy_advice::proto::v1::{AdviseRequest, DescribeRequest};
+use policy_advice::service::client::{connect, teacher_client, Client, ClientTls};
+use policy_advice::service::{serve, ServeError, TeacherConfig};
+use std::net::SocketAddr;
+use tokio::io::{AsyncBufReadExt, BufReader};
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+
+/// An in-process teacher serving on a real socket.
+pub struct Running {
+    pub addr: SocketAddr,
+    stop: Option<oneshot::Sender<()>>,
+    handle: JoinHandle<Result<(), ServeError>>,
+}
+
+impl Running {
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// Connect a token-less plaintext client.
+    pub async fn client(&self) -> Client {
+        self.client_with(None).await
+    }
+
+    pub async fn client_with(&self, token: Option<&str>) -> Client {
+        teacher_client(connect(&self.url(), None).await.expect("connect"), token).expect("client")
+    }
+
+    /// Signal shutdown and wait until the teacher has stopped and closed its ledger.
+    pub async fn stop(mut self) {
+        if let Some(tx) = self.stop.take() {
+            let _ = tx.send(());
+        }
+        (&mut self.handle).await.expect("serve task").expect("serve");
+    }
+}
+
+/// Start `serve` on 127.0.0.1:0.
+pub async fn start(config: TeacherConfig) -> Running {
+    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    let addr = listener.local_addr().unwrap();
+    let (tx, rx) = oneshot::channel::<()>();
+    let handle = tokio::spawn(serve(listener, config, async move {
+        let _ = rx.await;
+    }));
+    Running { addr, stop: Some(tx), handle }
+}
+
+/// The fingerprint a teacher reports.
+pub async fn fingerprint(c: &mut Client) -> String {
+    c.describe(DescribeRequest {}).await.expect("describe").into_inner().fingerprint
+}
+
+pub fn ask(student: &str, fingerprint: &str, state: u64) -> AdviseRequest {
+    AdviseRequest { student_id: student.into(), fingerprint: fingerprint.into(), state }
+}
+
+/// A test PKI: a CA, a server certificate for localhost / 127.0.0.1, a client certificate.
+pub struct Pki {
+    pub ca: String,
+    pub server_cert: String,
+    pub server_key: String,
+    pub client_cert: String,
+    pub client_key: String,
+}
+
+impl Pki {
+    pub fn new() -> Pki {
+        use rcgen::{BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, KeyPair, KeyUsagePurpose};
+        let ca_key = KeyPair::generate().unwrap();
+        let mut ca_params = CertificateParams::new(Vec::<String>::new()).unwrap();
+        ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+        ca_params.distinguished_name.push(DnType::CommonName, "policy-advice test CA");
+        ca_params.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign];
+        let ca = ca_params.self_signed(&ca_key).unwrap();
+
+        let server_key = KeyPair::generate().unwrap();
+        let mut sp = CertificateParams::new(vec!["localhost".to_string(), "127.0.0.1".to_string()]).unwrap();
+        sp.distinguished_name.push(DnType::CommonName, "teacher");
+        sp.extended_key_usages = vec![ExtendedKeyUsagePurpose::ServerAuth];
+        let server = sp.signed_by(&server_key, &ca, &ca_key).unwrap();
+
+        let client_key = KeyPair::generate().unwrap();
+        let mut cp = CertificateParams::new(Vec::<String>::new()).unwrap();
+        cp.distinguished_name.push(DnType::CommonName, "student");
+        cp.extended_key_usages = vec![ExtendedKeyUsagePurpose::ClientAuth];
+        let client = cp.signed_by(&client_key, &ca, &ca_key).unwrap();
+
+        Pki {
+            ca: ca.pem(),
+            server_cert: server.pem(),
+            server_key: server_key.serialize_pem(),
+            client_cert: client.pem(),
+            client_key: client_key.serialize_pem(),
+        }
+    }
+
+    pub fn client_tls(&self, with_identity: bool) -> ClientTls {
+        ClientTls {
+            ca: Some(self.ca.clone().into_bytes()),
+            identity: with_identity.then(|| (self.client_cert.clone().into_bytes(), self.client_key.clone().into_bytes())),
+            domain: Some("localhost".into()),
+        }
+    }
+}
+
+/// The real `teacher` binary, serving on 127.0.0.1:0; killed (SIGKILL) if dropped.
+pub struct Binary {
+    pub child: tokio::process::Child,
+    pub addr: SocketAddr,
+    pub stderr: Option<tokio::process::ChildStderr>,
+}
+
+pub fn teacher_exe() -> &'static str {
+    env!("CARGO_BIN_EXE_teacher")
+}
+
+/// Spawn `teacher serve --listen 127.0.0.1:0 <args>` and wait for its "listening on" line.
+pub async fn spawn_teacher(args: &[&str], envs: &[(&str, &str)]) -> Binary {
+    let mut cmd = tokio::process::Command::new(teacher_exe());
+    cmd.arg("serve").arg("--listen").arg("127.0.0.1:0").args(args).args(["--log", "warn"]);
+    for (k, v) in envs {
+        cmd.env(k, v);
+    }
+    let mut child = cmd
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .kill_on_drop(true)
+        .spawn()
+        .expect("spawn teacher");
+    let stdout = child.stdout.take().unwrap();
+    let mut lines = BufReader::new(stdout).lines();
+    let addr = loop {
+        match lines.next_line().await.expect("read stdout") {
+            Some(line) => {
+                if let Some(a) = line.strip_prefix("listening on ") {
+                    break a.parse().expect("address");
+                }
+            }
+            None => {
+                let mut err = String::new();
+                if let Some(mut e) = child.stderr.take() {
+                    use tokio::io::AsyncReadExt;
+                    let _ = e.read_to_string(&mut err).await;
+                }
+                panic!("teacher exited before listening: {err}");
+            }
+        }
+    };
+    // Keep reading stdout so the child never blocks on a full pipe.
+    tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
+    let stderr = child.stderr.take();
+    Binary { child, addr, stderr }
+}
+
+impl Binary {
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    pub async fn client(&self) -> Client {
+        teacher_client(connect(&self.url(), None).await.expect("connect"), None).unwrap()
+    }
+
+    /// Send a signal to the child.
+    pub fn signal(&self, sig: i32) {
+        let pid = self.child.id().expect("running child") as libc::pid_t;
+        // SAFETY: kill(2) on the pid of our own child, not yet reaped.
+        assert_eq!(unsafe { libc::kill(pid, sig) }, 0);
+    }
+}
