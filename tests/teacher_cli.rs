@@ -8,7 +8,11 @@ use std::process::Command;
 
 fn run(args: &[&str]) -> (i32, String, String) {
     let out = Command::new(teacher_exe()).args(args).output().expect("run teacher");
-    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
 }
 
 #[test]
@@ -71,7 +75,8 @@ fn bad_settings_are_refused_with_the_file_and_field_named() {
     assert!(rc == 1 && err.contains("--tls-key"), "{err}");
     let tokens = dir.path().join("tokens.toml");
     std::fs::write(&tokens, "[tokens]\n\"has space\" = \"s1\"\n").unwrap();
-    let (rc, _, err) = run(&["serve", "--domain", "combination-lock", "--ledger", ledger, "--tokens", tokens.to_str().unwrap()]);
+    let (rc, _, err) =
+        run(&["serve", "--domain", "combination-lock", "--ledger", ledger, "--tokens", tokens.to_str().unwrap()]);
     assert!(rc == 1 && err.contains(tokens.to_str().unwrap()) && err.contains("printable ASCII"), "{err}");
     let (rc, _, err) = run(&["serve", "--domain", "combination-lock", "--ledger", ledger, "--budget", "many"]);
     assert!(rc == 2 && err.contains("many"), "{err}");
@@ -81,7 +86,11 @@ fn bad_settings_are_refused_with_the_file_and_field_named() {
 
 async fn client(args: &[&str]) -> (i32, String, String) {
     let out = tokio::process::Command::new(teacher_exe()).args(args).output().await.expect("run teacher");
-    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -106,7 +115,10 @@ async fn config_file_environment_and_client_subcommands() {
 
     let (rc, out, err) = client(&["describe", "--addr", &addr, "--token", "tok-1"]).await;
     assert_eq!(rc, 0, "{err}");
-    assert!(out.contains("combination-lock:n=5") && out.contains("worst") && out.contains("budget       2 per student"), "{out}");
+    assert!(
+        out.contains("combination-lock:n=5") && out.contains("worst") && out.contains("budget       2 per student"),
+        "{out}"
+    );
     let (rc, _, err) = client(&["describe", "--addr", &addr]).await;
     assert!(rc == 1 && err.contains("UNAUTHENTICATED"), "{err}");
 
@@ -117,12 +129,16 @@ async fn config_file_environment_and_client_subcommands() {
     assert!(rc == 0 && out.contains("not charged"), "{out}");
     let (rc, out, _) = client(&["ask", "--addr", &addr, "--token", "tok-1", "--state", "2,3,9"]).await;
     assert_eq!(rc, 1);
-    assert!(out.contains("state 2: action") && out.contains("RESOURCE_EXHAUSTED") && out.contains("INVALID_ARGUMENT"), "{out}");
+    assert!(
+        out.contains("state 2: action") && out.contains("RESOURCE_EXHAUSTED") && out.contains("INVALID_ARGUMENT"),
+        "{out}"
+    );
     let (rc, out, _) = client(&["budget", "--addr", &addr, "--token", "tok-1"]).await;
     assert!(rc == 0 && out.contains("student s1: spent 2, left 0, total 2"), "{out}");
     let (rc, _, err) = client(&["budget", "--addr", &addr, "--token", "tok-1", "--student", "s2"]).await;
     assert!(rc == 1 && err.contains("PERMISSION_DENIED"), "{err}");
-    let (rc, _, err) = client(&["ask", "--addr", &addr, "--token", "tok-1", "--state", "0", "--fingerprint", "f00"]).await;
+    let (rc, _, err) =
+        client(&["ask", "--addr", &addr, "--token", "tok-1", "--state", "0", "--fingerprint", "f00"]).await;
     assert!(rc == 1 && err.contains("FAILED_PRECONDITION"), "{err}");
 
     let mut teacher = teacher;

@@ -82,7 +82,11 @@ async fn sigkill_under_load_loses_no_answered_charge_and_retries_are_free() {
         let got = received.keys().filter(|k| k.0 == student).count() as u64;
         let tried = attempted.iter().filter(|k| k.0 == student).count() as u64;
         // Every answered charge is recorded; nothing that was never asked is.
-        assert!(got <= b.spent && b.spent <= tried, "student {student}: {got} answered, {} recorded, {tried} asked", b.spent);
+        assert!(
+            got <= b.spent && b.spent <= tried,
+            "student {student}: {got} answered, {} recorded, {tried} asked",
+            b.spent
+        );
     }
     // Answered pairs: the same action, not charged again.
     for (&(student, state), &action) in &received {

@@ -39,11 +39,8 @@ async fn describe_health_and_reflection_answer() {
     let channel = connect(&t.url(), None).await.unwrap();
     let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
     for service in ["", "advice.v1.Teacher"] {
-        let r = health
-            .check(tonic_health::pb::HealthCheckRequest { service: service.into() })
-            .await
-            .unwrap()
-            .into_inner();
+        let r =
+            health.check(tonic_health::pb::HealthCheckRequest { service: service.into() }).await.unwrap().into_inner();
         assert_eq!(r.status(), tonic_health::pb::health_check_response::ServingStatus::Serving, "{service:?}");
     }
     let unknown = health.check(tonic_health::pb::HealthCheckRequest { service: "nope".into() }).await;
@@ -57,7 +54,10 @@ async fn describe_health_and_reflection_answer() {
         };
         let mut r = ServerReflectionClient::new(channel.clone());
         let reqs = vec![
-            ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) },
+            ServerReflectionRequest {
+                host: String::new(),
+                message_request: Some(MessageRequest::ListServices(String::new())),
+            },
             ServerReflectionRequest {
                 host: String::new(),
                 message_request: Some(MessageRequest::FileContainingSymbol("advice.v1.Teacher".into())),
@@ -85,7 +85,10 @@ async fn describe_health_and_reflection_answer() {
             server_reflection_response::MessageResponse, ServerReflectionRequest,
         };
         let mut r = ServerReflectionClient::new(channel);
-        let req = ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) };
+        let req = ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(MessageRequest::ListServices(String::new())),
+        };
         let mut stream = r.server_reflection_info(tokio_stream::iter(vec![req])).await.unwrap().into_inner();
         let resp = stream.message().await.unwrap().unwrap().message_response.unwrap();
         let MessageResponse::ListServicesResponse(list) = resp else { panic!("{resp:?}") };
@@ -338,7 +341,9 @@ async fn concurrent_clients_never_spend_more_than_the_budget() {
 async fn tokens_isolate_students() {
     let dir = tempfile::tempdir().unwrap();
     let mut cfg = config(&dir, "combination-lock:n=5", BudgetSpec::Fixed(3));
-    cfg.tokens = Some(TokenMap::from_toml_str("[tokens]\n\"tok-alice\" = \"alice\"\n\"tok-bob\" = \"bob\"\n", "t.toml").unwrap());
+    cfg.tokens = Some(
+        TokenMap::from_toml_str("[tokens]\n\"tok-alice\" = \"alice\"\n\"tok-bob\" = \"bob\"\n", "t.toml").unwrap(),
+    );
     let t = start(cfg).await;
     let fp = policy_advice::domains::load("combination-lock:n=5").unwrap().fingerprint().to_string();
 
@@ -371,7 +376,8 @@ async fn tokens_isolate_students() {
     assert_eq!(code(alice.budget(BudgetRequest { student_id: "bob".into() }).await).0, Code::PermissionDenied);
     let batch = AdviseBatchRequest { student_id: "bob".into(), fingerprint: fp.clone(), states: vec![0] };
     assert_eq!(code(alice.advise_batch(batch).await).0, Code::PermissionDenied);
-    let mut st = alice.advise_stream(tokio_stream::iter(vec![ask("bob", &fp, 4), ask("", &fp, 1)])).await.unwrap().into_inner();
+    let mut st =
+        alice.advise_stream(tokio_stream::iter(vec![ask("bob", &fp, 4), ask("", &fp, 1)])).await.unwrap().into_inner();
     let first = st.message().await.unwrap().unwrap().result.unwrap();
     assert!(matches!(first, advise_result::Result::Error(e) if e.code == Code::PermissionDenied as i32));
     let second = st.message().await.unwrap().unwrap().result.unwrap();
@@ -397,7 +403,8 @@ async fn tls_and_mutual_tls() {
     // TLS: a client that trusts the CA gets answers; plaintext and untrusting clients do not.
     let dir = tempfile::tempdir().unwrap();
     let mut cfg = config(&dir, "combination-lock:n=5", BudgetSpec::States);
-    cfg.tls = Some(TlsPem { cert: pki.server_cert.clone().into(), key: pki.server_key.clone().into(), client_ca: None });
+    cfg.tls =
+        Some(TlsPem { cert: pki.server_cert.clone().into(), key: pki.server_key.clone().into(), client_ca: None });
     let t = start(cfg).await;
     let https = format!("https://{}", t.addr);
     let ch = connect(&https, Some(&pki.client_tls(false))).await.unwrap();
@@ -444,7 +451,8 @@ async fn tls_and_mutual_tls() {
     // Bad PEM is reported at startup.
     let dir = tempfile::tempdir().unwrap();
     let mut cfg = config(&dir, "combination-lock:n=5", BudgetSpec::States);
-    cfg.tls = Some(TlsPem { cert: pki.server_cert.clone().into(), key: b"-----BEGIN nonsense".to_vec(), client_ca: None });
+    cfg.tls =
+        Some(TlsPem { cert: pki.server_cert.clone().into(), key: b"-----BEGIN nonsense".to_vec(), client_ca: None });
     let e = Teacher::open(cfg).err().expect("bad key refused").to_string();
     assert!(e.starts_with("TLS:"), "{e}");
 }

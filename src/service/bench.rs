@@ -288,6 +288,9 @@ pub async fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
     Ok(BenchReport { task: d.task, states: d.states, uncharged, charged, throughput })
 }
 
+/// One client's answered and refused counts and its latencies.
+type ClientTally = (u64, u64, Vec<Duration>);
+
 async fn load(
     opts: &BenchOptions,
     mode: Mode,
@@ -304,7 +307,7 @@ async fn load(
     }
     let start = Instant::now();
     let deadline = start + opts.duration;
-    let mut tasks: tokio::task::JoinSet<Result<(u64, u64, Vec<Duration>), BenchError>> = tokio::task::JoinSet::new();
+    let mut tasks: tokio::task::JoinSet<Result<ClientTally, BenchError>> = tokio::task::JoinSet::new();
     for c in 0..clients {
         let mut client = conns[c % n_conn].clone();
         let fp = fp.to_string();

@@ -72,7 +72,9 @@ pub struct Pki {
 
 impl Pki {
     pub fn new() -> Pki {
-        use rcgen::{BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, KeyPair, KeyUsagePurpose};
+        use rcgen::{
+            BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, KeyPair, KeyUsagePurpose,
+        };
         let ca_key = KeyPair::generate().unwrap();
         let mut ca_params = CertificateParams::new(Vec::<String>::new()).unwrap();
         ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
@@ -104,7 +106,8 @@ impl Pki {
     pub fn client_tls(&self, with_identity: bool) -> ClientTls {
         ClientTls {
             ca: Some(self.ca.clone().into_bytes()),
-            identity: with_identity.then(|| (self.client_cert.clone().into_bytes(), self.client_key.clone().into_bytes())),
+            identity: with_identity
+                .then(|| (self.client_cert.clone().into_bytes(), self.client_key.clone().into_bytes())),
             domain: Some("localhost".into()),
         }
     }
