@@ -589,3 +589,44 @@ async fn metrics_endpoint_counts_queries_charges_and_exhaustion() {
     tx.send(()).unwrap();
     server.await.unwrap().unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn oversized_messages_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(&dir, "combination-lock:n=5", BudgetSpec::States);
+    cfg.limits.max_message_bytes = 1024;
+    let t = start(cfg).await;
+    let mut c = t.client().await;
+    let fp = fingerprint(&mut c).await;
+    let big = AdviseBatchRequest { student_id: "s1".into(), fingerprint: fp.clone(), states: vec![1; 2000] };
+    let (k, m) = code(c.advise_batch(big).await);
+    assert_eq!(k, Code::OutOfRange, "{m}");
+    assert!(m.contains("1024"), "{m}");
+    // Nothing was charged and the teacher still answers.
+    assert!(c.advise(ask("s1", &fp, 1)).await.unwrap().into_inner().charged);
+    t.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_ends_open_streams_with_unavailable() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(&dir, "combination-lock:n=5", BudgetSpec::States);
+    cfg.limits.shutdown_grace = std::time::Duration::from_secs(120);
+    let t = start(cfg).await;
+    let mut c = t.client().await;
+    let fp = fingerprint(&mut c).await;
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let mut stream = c.advise_stream(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    tx.send(ask("s1", &fp, 2)).await.unwrap();
+    let first = stream.message().await.unwrap().unwrap().result.unwrap();
+    assert!(matches!(first, advise_result::Result::Advice(a) if a.charged));
+    // The client keeps its side of the stream open; shutting down must end the stream rather than
+    // wait out the grace period for it.
+    let started = std::time::Instant::now();
+    let stopping = tokio::spawn(t.stop());
+    let end = stream.message().await;
+    assert_eq!(end.expect_err("the stream ends with a status").code(), Code::Unavailable);
+    stopping.await.unwrap();
+    assert!(started.elapsed() < std::time::Duration::from_secs(60), "{:?}", started.elapsed());
+    drop(tx);
+}
