@@ -667,6 +667,7 @@ fn bench_command(args: BenchArgs) -> Result<()> {
     // The load generator runs on one thread, like a student daemon's network loop; the other
     // core is left to the teacher.
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let load_before = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let report = rt.block_on(bench::run(&opts))?;
     drop(rt);
     println!(
@@ -686,6 +687,7 @@ fn bench_command(args: BenchArgs) -> Result<()> {
                 .to_string()))
             .unwrap_or_else(|| "unknown CPU".into())
     );
+    println!("load average before the run: {}", load_before.split_whitespace().take(3).collect::<Vec<_>>().join(" "));
     print!("{report}");
     drop(child);
     Ok(())
