@@ -35,6 +35,12 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Serve a teacher policy (settings from flags, TEACHER_* environment variables or a TOML file).
+    #[command(
+        after_help = "Each setting comes from its flag, else its environment variable, else the --config file, else \
+        its default.\n\nExample:\n  teacher serve --domain grid-world --policy optimal --listen 127.0.0.1:50051 \
+        --ledger teacher-1.redb --budget states --metrics 127.0.0.1:9464\n\nOn startup it prints `listening on ADDR` \
+        on stdout. SIGINT/SIGTERM stop it gracefully: in-flight charges finish and are durable."
+    )]
     Serve(ServeArgs),
     /// Ask a teacher for its action in one or more states (charged the first time).
     Ask(AskArgs),

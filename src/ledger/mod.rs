@@ -458,7 +458,11 @@ fn writer_loop(
             }
         }
 
+        let started = std::time::Instant::now();
         let committed = if new_records.is_empty() { Ok(()) } else { commit(&db, &new_records) };
+        if !new_records.is_empty() {
+            tracing::debug!(records = new_records.len(), jobs = jobs.len(), elapsed = ?started.elapsed(), "ledger commit");
+        }
         match committed {
             Ok(()) => {
                 if !new_records.is_empty() {
