@@ -235,7 +235,14 @@ impl Ledger {
     /// corrupt.
     pub fn open(path: &Path, meta: &LedgerMeta, budget: u64, options: LedgerOptions) -> Result<Ledger, LedgerError> {
         let shown = path.display().to_string();
-        let db = Database::create(path).map_err(|e| storage(&shown)(&e))?;
+        let db = Database::create(path).map_err(|e| match &e {
+            redb::DatabaseError::Storage(redb::StorageError::Io(io))
+                if io.kind() == std::io::ErrorKind::InvalidData =>
+            {
+                storage(&shown)(&format!("{e}: not a ledger (redb database) file, or a damaged one"))
+            }
+            _ => storage(&shown)(&e),
+        })?;
         let (index, next_seq) = Self::load(&db, &shown, meta)?;
         let shared = Arc::new(Shared {
             path: shown,
