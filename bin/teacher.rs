@@ -461,13 +461,14 @@ fn serve(args: ServeArgs) -> Result<()> {
         };
         let config = s.config;
         let teacher = tokio::task::spawn_blocking(move || Teacher::open(config)).await??;
+        // A closed stdout (a supervisor that stopped reading) must not stop the teacher.
         let mut out = std::io::stdout().lock();
-        writeln!(out, "listening on {}", listener.local_addr()?)?;
+        let _ = writeln!(out, "listening on {}", listener.local_addr()?);
         if let Some(m) = &metrics {
-            writeln!(out, "metrics on http://{}/metrics", m.local_addr()?)?;
+            let _ = writeln!(out, "metrics on http://{}/metrics", m.local_addr()?);
         }
-        writeln!(out, "task {} fingerprint {}", teacher.info().task, teacher.info().fingerprint)?;
-        out.flush()?;
+        let _ = writeln!(out, "task {} fingerprint {}", teacher.info().task, teacher.info().fingerprint);
+        let _ = out.flush();
         drop(out);
         teacher.serve(listener, metrics, shutdown_signal()).await?;
         Ok(())
