@@ -1,15 +1,13 @@
 //! The teacher's metrics and the Prometheus text-format endpoint that serves them.
 //!
 //! Counters are plain atomics updated on the request path; [`Metrics::render`] writes them in
-//! the Prometheus text exposition format (version 0.0.4). [`serve_metrics`] is a deliberately
-//! tiny HTTP/1.1 responder on its own listener: `GET /metrics` answers the text, anything else
-//! 404, one request per connection.
+//! the Prometheus text exposition format (version 0.0.4). [`serve_metrics`] answers
+//! `GET /metrics` on its own listener through the crate's small HTTP responder ([`crate::http`]).
 
 use crate::ledger::Ledger;
 use std::fmt::Write as _;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpListener;
 
 /// Upper bounds of the latency histogram buckets, in seconds.
@@ -200,66 +198,15 @@ impl Metrics {
     }
 }
 
-/// Serve `GET /metrics` on `listener` until `shutdown` resolves. `render` produces the body.
+/// Serve `GET /metrics` (Prometheus text format, from `render`) on `listener` until `shutdown`.
 pub async fn serve_metrics<F, R>(listener: TcpListener, render: R, shutdown: F)
 where
     F: std::future::Future<Output = ()>,
     R: Fn() -> String + Clone + Send + 'static,
 {
-    tokio::pin!(shutdown);
-    loop {
-        let accepted = tokio::select! {
-            _ = &mut shutdown => break,
-            a = listener.accept() => a,
-        };
-        let (stream, peer) = match accepted {
-            Ok(a) => a,
-            Err(e) => {
-                tracing::warn!(error = %e, "metrics: accept failed");
-                // Back off so that a persistent error (out of file descriptors) does not spin.
-                tokio::time::sleep(Duration::from_millis(50)).await;
-                continue;
-            }
-        };
-        let render = render.clone();
-        tokio::spawn(async move {
-            if let Err(e) = respond(stream, render).await {
-                tracing::debug!(%peer, error = %e, "metrics: connection failed");
-            }
-        });
-    }
-}
-
-async fn respond<R: Fn() -> String>(mut stream: tokio::net::TcpStream, render: R) -> std::io::Result<()> {
-    let mut buf = Vec::with_capacity(1024);
-    let mut chunk = [0u8; 1024];
-    // Read the request head (bounded in size and time).
-    let read = async {
-        while !buf.windows(4).any(|w| w == b"\r\n\r\n") && buf.len() < 16 * 1024 {
-            let n = stream.read(&mut chunk).await?;
-            if n == 0 {
-                break;
-            }
-            buf.extend_from_slice(&chunk[..n]);
-        }
-        Ok::<_, std::io::Error>(())
+    let route = move |path: &str| {
+        (path == "/metrics")
+            .then(|| crate::http::Page { content_type: "text/plain; version=0.0.4; charset=utf-8", body: render() })
     };
-    if tokio::time::timeout(Duration::from_secs(5), read).await.is_err() {
-        return Ok(());
-    }
-    let head = String::from_utf8_lossy(&buf);
-    let mut parts = head.lines().next().unwrap_or("").split_whitespace();
-    let (method, path) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
-    let path = path.split('?').next().unwrap_or("");
-    let (status, content_type, body) = match (method, path) {
-        ("GET", "/metrics") => ("200 OK", "text/plain; version=0.0.4; charset=utf-8", render()),
-        ("GET", _) => ("404 Not Found", "text/plain; charset=utf-8", "not found; try /metrics\n".to_string()),
-        _ => ("405 Method Not Allowed", "text/plain; charset=utf-8", "only GET is supported\n".to_string()),
-    };
-    let response = format!(
-        "HTTP/1.1 {status}\r\nContent-Type: {content_type}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-        body.len()
-    );
-    stream.write_all(response.as_bytes()).await?;
-    stream.shutdown().await
+    crate::http::serve(listener, route, shutdown).await
 }
