@@ -69,6 +69,8 @@ enum Command {
         #[arg(long, short)]
         out: Option<PathBuf>,
     },
+    /// Run a learning experiment (the mixing loop or a baseline) and print its learning curve.
+    Run(policy_advice::experiment::RunArgs),
 }
 
 /// Which task to work on.
@@ -199,6 +201,10 @@ fn main() -> Result<()> {
                 v["q"] = serde_json::json!(sol.q);
             }
             println!("{v}");
+            Ok(())
+        }
+        Command::Run(args) => {
+            policy_advice::experiment::run(&args)?;
             Ok(())
         }
         Command::Policy { task, kind, out } => {

@@ -14,6 +14,8 @@
 //!   beta_i > 0, every teacher is asked (DESIGN.md §5), whether or not this step follows advice;
 //!   or offline (Algorithm 2) before the first iteration, a random walk whose steps are reported
 //!   ([`MixingRun::offline_report`]) and are neither learned from nor counted in the curve.
+//! * [`Replan::Episodes`] (not the paper's, off by default) also replans inside an iteration
+//!   whenever UCRL2's episode rule fires, as REGAL.C alone does.
 //! * beta schedules ([`BetaSchedule`]): `exp:<p>` (beta_i = p^i; paper p = 0.5), `linear:<k>`
 //!   (beta_i = max(0, 1 - i/k): our reading, a straight line from 1 at i = 0 to 0 at i = k, so
 //!   that like `exp` iteration 1 already mixes), `const:<b>` (probabilistic policy reuse for
@@ -29,7 +31,7 @@ use crate::advisor::Advisor;
 use crate::grand_teacher::{GrandTeacher, GrandTeacherConfig, GrandTeacherError, OfflineReport};
 use crate::mdp::Mdp;
 use crate::measures::{IterationRecord, Tally};
-use crate::regal::{RegalConfig, RegalError, RegalLearner};
+use crate::regal::{EpisodeRule, RegalConfig, RegalError, RegalLearner};
 use crate::seeding;
 use rand::Rng;
 use rand_pcg::Pcg64;
@@ -221,6 +223,38 @@ impl fmt::Display for MixMode {
     }
 }
 
+/// When the student's REGAL.C policy is recomputed inside the mixing loop.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum Replan {
+    /// At each iteration boundary only (Algorithm 3; default).
+    #[default]
+    Iteration,
+    /// Also within an iteration, whenever UCRL2's episode rule fires (a variant, not the paper's).
+    Episodes,
+}
+
+impl FromStr for Replan {
+    type Err = MixingError;
+    fn from_str(s: &str) -> Result<Self, MixingError> {
+        match s {
+            "iteration" => Ok(Replan::Iteration),
+            "episodes" => Ok(Replan::Episodes),
+            _ => {
+                Err(MixingError::Invalid { field: "replan", message: format!("{s:?}: expected iteration or episodes") })
+            }
+        }
+    }
+}
+
+impl fmt::Display for Replan {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Replan::Iteration => "iteration",
+            Replan::Episodes => "episodes",
+        })
+    }
+}
+
 /// How the grand teacher is built.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 pub enum Construction {
@@ -251,6 +285,8 @@ pub struct MixingConfig {
     pub grand_teacher: GrandTeacherConfig,
     /// Online or offline construction of the grand teacher.
     pub construction: Construction,
+    /// When REGAL.C is replanned (paper: at iteration boundaries).
+    pub replan: Replan,
     /// Keep every step's reward in the records.
     pub record_step_rewards: bool,
 }
@@ -265,6 +301,7 @@ impl Default for MixingConfig {
             regal: RegalConfig::default(),
             grand_teacher: GrandTeacherConfig::default(),
             construction: Construction::Online,
+            replan: Replan::Iteration,
             record_step_rewards: false,
         }
     }
@@ -297,6 +334,7 @@ pub struct MixingState {
     /// The run's seed.
     pub seed: u64,
     learner: RegalLearner,
+    episodes: EpisodeRule,
     grand: Option<GrandTeacher>,
     rng: Pcg64,
     state: usize,
@@ -319,11 +357,13 @@ impl MixingRun {
     pub fn new(mdp: Arc<Mdp>, config: MixingConfig, seed: u64) -> Result<Self, MixingError> {
         config.validate()?;
         let learner = RegalLearner::new(&mdp, config.regal.clone())?;
+        let episodes = EpisodeRule::new(learner.counts());
         let st = MixingState {
             fingerprint: mdp.fingerprint().to_string(),
             config,
             seed,
             learner,
+            episodes,
             grand: None,
             rng: seeding::rng(seed, seeding::streams::RUN),
             state: mdp.start(),
@@ -417,6 +457,8 @@ impl MixingRun {
             return Err(MixingError::Teachers { want: grand.counters().len(), got: n_teachers });
         }
         let i = st.completed + 1;
+        // Rounds of an offline construction count in iteration 1's queries.
+        let rounds_before = grand.rounds();
         let uses_teachers = st.config.beta.uses_teachers() && n_teachers > 0;
         if i == 1 && uses_teachers {
             if let Construction::Offline { max_steps } = st.config.construction {
@@ -426,14 +468,15 @@ impl MixingRun {
         let mut plans = 0;
         if i >= 2 {
             st.learner.replan(mdp);
+            st.episodes.begin(st.learner.counts());
             plans = 1;
         }
+        let episodes = st.config.replan == Replan::Episodes && i >= 2;
         let beta = if n_teachers > 0 { st.config.beta.beta(i) } else { 0.0 };
         let follow_iteration = match st.config.mix {
             MixMode::PerIteration => coin(&mut st.rng, beta),
             MixMode::PerStep => false,
         };
-        let rounds_before = grand.rounds();
         let mut tally = Tally::new(i, beta, st.config.record_step_rewards);
         let mut s = st.state;
         for _ in 0..st.config.steps {
@@ -450,6 +493,11 @@ impl MixingRun {
             st.learner.observe(pair, next, reward);
             tally.step(reward, advised);
             s = next;
+            if episodes && st.episodes.should_end(st.learner.counts(), pair) {
+                st.learner.replan(mdp);
+                st.episodes.begin(st.learner.counts());
+                plans += 1;
+            }
         }
         st.state = s;
         let mut rec = tally.finish(st.cumulative_steps, st.cumulative_reward);

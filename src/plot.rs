@@ -76,14 +76,10 @@ pub fn render(stem: &Path, title: &str, panels: &[Panel]) -> Result<Vec<PathBuf>
     let size = (520 * panels.len() as u32, 440);
     let svg = stem.with_extension("svg");
     let png = stem.with_extension("png");
-    draw(SVGBackend::new(&svg, size).into_drawing_area(), title, panels).map_err(|message| PlotError::Draw {
-        path: svg.display().to_string(),
-        message,
-    })?;
-    draw(BitMapBackend::new(&png, size).into_drawing_area(), title, panels).map_err(|message| PlotError::Draw {
-        path: png.display().to_string(),
-        message,
-    })?;
+    draw(SVGBackend::new(&svg, size).into_drawing_area(), title, panels)
+        .map_err(|message| PlotError::Draw { path: svg.display().to_string(), message })?;
+    draw(BitMapBackend::new(&png, size).into_drawing_area(), title, panels)
+        .map_err(|message| PlotError::Draw { path: png.display().to_string(), message })?;
     Ok(vec![svg, png])
 }
 
@@ -181,13 +177,12 @@ where
     let (xr, _) = (chart.x_range(), chart.y_range());
     for (i, s) in panel.series.iter().enumerate() {
         let color = Palette99::pick(i).to_rgba();
-        let points: Vec<(f64, f64)> = s
-            .x
-            .iter()
-            .copied()
-            .zip(s.y.iter().copied())
-            .filter(|&(x, y)| !panel.log_log || (x > 0.0 && y > 0.0))
-            .collect();
+        let points: Vec<(f64, f64)> =
+            s.x.iter()
+                .copied()
+                .zip(s.y.iter().copied())
+                .filter(|&(x, y)| !panel.log_log || (x > 0.0 && y > 0.0))
+                .collect();
         if let Some(e) = &s.err {
             let mut band: Vec<(f64, f64)> = s.x.iter().zip(&s.y).zip(e).map(|((&x, &y), &e)| (x, y + e)).collect();
             band.extend(s.x.iter().zip(&s.y).zip(e).rev().map(|((&x, &y), &e)| (x, y - e)));
@@ -214,8 +209,12 @@ where
         let _ = j;
     }
     if panel.sqrt_guide {
-        let mut ends: Vec<(f64, f64)> =
-            panel.series.iter().filter_map(|s| Some((*s.x.last()?, *s.y.last()?))).filter(|&(x, y)| x > 0.0 && y > 0.0).collect();
+        let mut ends: Vec<(f64, f64)> = panel
+            .series
+            .iter()
+            .filter_map(|s| Some((*s.x.last()?, *s.y.last()?)))
+            .filter(|&(x, y)| x > 0.0 && y > 0.0)
+            .collect();
         ends.sort_by(|a, b| a.1.total_cmp(&b.1));
         if let Some(&(xe, ye)) = ends.get(ends.len() / 2) {
             let c = ye / xe.sqrt();
@@ -260,9 +259,19 @@ mod tests {
             err: Some(vec![0.05; 10]),
             dashed: false,
         };
-        let regret = Series { label: "regret".into(), x: xs.clone(), y: xs.iter().map(|x| 3.0 * x.sqrt()).collect(), ..Default::default() };
+        let regret = Series {
+            label: "regret".into(),
+            x: xs.clone(),
+            y: xs.iter().map(|x| 3.0 * x.sqrt()).collect(),
+            ..Default::default()
+        };
         let panels = vec![
-            Panel { title: "a".into(), series: vec![line], hlines: vec![("lambda*".into(), 0.0)], ..Default::default() },
+            Panel {
+                title: "a".into(),
+                series: vec![line],
+                hlines: vec![("lambda*".into(), 0.0)],
+                ..Default::default()
+            },
             Panel { title: "b".into(), series: vec![regret], log_log: true, sqrt_guide: true, ..Default::default() },
         ];
         let files = render(&dir.path().join("fig"), "test figure", &panels).unwrap();

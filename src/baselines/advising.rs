@@ -66,6 +66,19 @@ impl fmt::Display for AdvisingRule {
     }
 }
 
+/// Settings of a budgeted-advising run.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AdvisingConfig {
+    /// When the teacher advises.
+    pub rule: AdvisingRule,
+    /// Units of advice (one per advised step).
+    pub budget: u64,
+    /// The student's REGAL.C settings.
+    pub regal: RegalConfig,
+    /// Iterations and steps.
+    pub horizon: Horizon,
+}
+
 /// A student learning with REGAL.C, advised by one teacher on a budget.
 pub struct AdvisingRun {
     mdp: Arc<Mdp>,
@@ -80,17 +93,15 @@ pub struct AdvisingRun {
 }
 
 impl AdvisingRun {
-    /// A run where `teacher` advises by `rule` with `budget` units; `q` is Q* of the task, per pair.
+    /// A run where `teacher` advises by `config.rule`; `q` is Q* of the task, per pair.
     pub fn new(
         mdp: Arc<Mdp>,
         teacher: &Policy,
         q: &[f64],
-        rule: AdvisingRule,
-        budget: u64,
-        regal: RegalConfig,
-        horizon: Horizon,
+        config: AdvisingConfig,
         seed: u64,
     ) -> Result<Self, RegalError> {
+        let AdvisingConfig { rule, budget, regal, horizon } = config;
         let learner = RegalLearner::new(&mdp, regal)?;
         let importance = (0..mdp.n_states())
             .map(|s| {
@@ -198,7 +209,8 @@ mod tests {
         let (m, opt, q) = setup();
         let horizon = Horizon { iterations: 3, steps: 100, record_step_rewards: false };
         for rule in [AdvisingRule::Early, AdvisingRule::Importance(0.0), AdvisingRule::Mistake(0.0)] {
-            let mut run = AdvisingRun::new(m.clone(), &opt, &q, rule, 50, RegalConfig::default(), horizon, 4).unwrap();
+            let config = AdvisingConfig { rule, budget: 50, regal: RegalConfig::default(), horizon };
+            let mut run = AdvisingRun::new(m.clone(), &opt, &q, config, 4).unwrap();
             let mut advised = 0;
             while let Some(r) = run.next_iteration() {
                 advised += r.advised_steps;
@@ -216,12 +228,9 @@ mod tests {
     fn mistake_correcting_only_advises_when_the_student_errs() {
         let (m, opt, q) = setup();
         let horizon = Horizon { iterations: 1, steps: 300, record_step_rewards: false };
-        let mut early =
-            AdvisingRun::new(m.clone(), &opt, &q, AdvisingRule::Early, 1000, RegalConfig::default(), horizon, 9)
-                .unwrap();
-        let mut mistake =
-            AdvisingRun::new(m.clone(), &opt, &q, AdvisingRule::Mistake(0.0), 1000, RegalConfig::default(), horizon, 9)
-                .unwrap();
+        let config = |rule| AdvisingConfig { rule, budget: 1000, regal: RegalConfig::default(), horizon };
+        let mut early = AdvisingRun::new(m.clone(), &opt, &q, config(AdvisingRule::Early), 9).unwrap();
+        let mut mistake = AdvisingRun::new(m.clone(), &opt, &q, config(AdvisingRule::Mistake(0.0)), 9).unwrap();
         let e = early.next_iteration().unwrap();
         let k = mistake.next_iteration().unwrap();
         assert_eq!(e.advised_steps, 300);

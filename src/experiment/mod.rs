@@ -6,6 +6,7 @@
 //!     [--beta exp:0.5] [--mix per-step] [--iterations 10] [--steps 200] [--delta 0.8] \
 //!     [--span-bound 1000] [--confidence-scale 1] [--budget states|<n>] [--tie lowest] \
 //!     [--quorum 1] [--rewards known] [--grand-teacher online|offline[:<max-steps>]] \
+//!     [--replan iteration|episodes] \
 //!     [--csv out.csv] [--jobs 1] [--quiet]
 //! ```
 //!
@@ -21,7 +22,7 @@ pub mod csv;
 pub mod teachers;
 
 use crate::advisor::LocalAdvisor;
-use crate::baselines::advising::{AdvisingRule, AdvisingRun};
+use crate::baselines::advising::{AdvisingConfig, AdvisingRule, AdvisingRun};
 use crate::baselines::optimal::OptimalRun;
 use crate::baselines::regal::RegalRun;
 use crate::baselines::rlpa::{RlpaConfig, RlpaRun};
@@ -34,7 +35,7 @@ use crate::mixing::{BetaSchedule, Construction, MixMode, MixingConfig, MixingErr
 use crate::policies::PolicyError;
 use crate::regal::{RegalConfig, RegalError, RewardModel};
 use crate::seeding;
-use crate::solver::{solve, SolveOptions, Solution, SolverError};
+use crate::solver::{solve, Solution, SolveOptions, SolverError};
 use std::fmt;
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -132,6 +133,9 @@ pub struct RunArgs {
     /// known or estimated rewards.
     #[arg(long, default_value = "known")]
     pub rewards: String,
+    /// When the mixing loop replans REGAL.C: iteration (Algorithm 3) or episodes (also on UCRL2's rule).
+    #[arg(long, default_value = "iteration")]
+    pub replan: String,
     /// online, or offline[:<max-steps>] (Algorithm 2 first).
     #[arg(long = "grand-teacher", default_value = "online")]
     pub grand_teacher: String,
@@ -261,14 +265,20 @@ impl Experiment {
         }
         let beta: BetaSchedule = args.beta.parse()?;
         let mix: MixMode = args.mix.parse()?;
-        let tie: TieRule = args.tie.parse().map_err(|e: crate::grand_teacher::GrandTeacherError| invalid("tie", e.to_string()))?;
+        let tie: TieRule =
+            args.tie.parse().map_err(|e: crate::grand_teacher::GrandTeacherError| invalid("tie", e.to_string()))?;
         let rewards: RewardModel = args.rewards.parse()?;
         let construction = match args.grand_teacher.as_str() {
             "online" => Construction::Online,
             "offline" => Construction::Offline { max_steps: 10_000_000 },
             other => match other.strip_prefix("offline:").map(str::parse::<u64>) {
                 Some(Ok(max_steps)) => Construction::Offline { max_steps },
-                _ => return Err(invalid("grand-teacher", format!("{other:?}: expected online or offline[:<max-steps>]"))),
+                _ => {
+                    return Err(invalid(
+                        "grand-teacher",
+                        format!("{other:?}: expected online or offline[:<max-steps>]"),
+                    ))
+                }
             },
         };
         let regal = RegalConfig {
@@ -286,6 +296,7 @@ impl Experiment {
             regal,
             grand_teacher: GrandTeacherConfig { quorum: args.quorum, tie },
             construction,
+            replan: args.replan.parse()?,
             record_step_rewards: false,
         };
         mixing.validate()?;
@@ -360,12 +371,14 @@ impl Experiment {
             Method::Optimal => drain(&mut OptimalRun::new(mdp, &self.solution, self.horizon(), seed)),
             Method::Rlpa => {
                 let config = RlpaConfig { delta: self.mixing.regal.delta, ..RlpaConfig::default() };
-                let mut run = RlpaRun::new(mdp, &policies, config, self.horizon(), seed).map_err(|m| invalid("teachers", m))?;
+                let mut run =
+                    RlpaRun::new(mdp, &policies, config, self.horizon(), seed).map_err(|m| invalid("teachers", m))?;
                 drain(&mut run);
             }
             Method::Advising(rule) => {
                 let q = &self.solution.q;
-                let mut run = AdvisingRun::new(mdp, &policies[0], q, rule, self.budget, regal, self.horizon(), seed)?;
+                let config = AdvisingConfig { rule, budget: self.budget, regal, horizon: self.horizon() };
+                let mut run = AdvisingRun::new(mdp, &policies[0], q, config, seed)?;
                 drain(&mut run);
             }
         }

@@ -99,7 +99,9 @@ mod tests {
         assert_eq!(parse_group("random:5:3").unwrap()[0], TeacherItem { kind: "random:5".into(), count: 3 });
         assert_eq!(parse_group("epsilon:0.1").unwrap()[0], TeacherItem { kind: "epsilon:0.1".into(), count: 1 });
         assert_eq!(parse_group("worst").unwrap()[0].count, 1);
-        for (spec, needle) in [("optimal:0", "count must be at least 1"), ("best:3", "unknown policy"), ("optimal:2,", "empty")] {
+        for (spec, needle) in
+            [("optimal:0", "count must be at least 1"), ("best:3", "unknown policy"), ("optimal:2,", "empty")]
+        {
             let e = parse_group(spec).unwrap_err();
             assert!(e.contains(needle), "{spec}: {e}");
         }

@@ -35,6 +35,7 @@ fn key(rank: &[u32], s: u32, dir: Direction) -> u32 {
 /// Shift mass onto `target`, calling `take(entry, amount)` for each support entry that loses mass.
 /// Returns the mass added to `target`. `next`/`prob` is the support, `scratch` a reusable buffer.
 #[inline]
+#[allow(clippy::too_many_arguments)]
 fn shift<F: FnMut(usize, f64)>(
     next: &[u32],
     prob: &[f64],

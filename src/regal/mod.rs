@@ -118,7 +118,7 @@ impl RegalConfig {
     /// Check every setting.
     pub fn validate(&self) -> Result<(), RegalError> {
         let bad = |field, message: String| Err(RegalError::Invalid { field, message });
-        if !(self.span_bound > 0.0) {
+        if self.span_bound.is_nan() || self.span_bound <= 0.0 {
             return bad("span-bound", format!("{} is not positive", self.span_bound));
         }
         if !(self.delta > 0.0 && self.delta < 1.0) {
@@ -131,7 +131,7 @@ impl RegalConfig {
             return bad("tau", format!("{} is not in (0, 1]", self.tau));
         }
         if let Some(e) = self.epsilon {
-            if !(e > 0.0) {
+            if e.is_nan() || e <= 0.0 {
                 return bad("epsilon", format!("{e} is not positive"));
             }
         }

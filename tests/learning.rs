@@ -1,0 +1,320 @@
+//! The student's learning engine checked end to end: REGAL.C alone learns the combination lock,
+//! the mixing loop follows its beta schedule, beats REGAL.C with good teachers, survives bad
+//! ones (where RLPA cannot), resumes from a checkpoint exactly, and experiments are reproducible.
+
+use policy_advice::advisor::{Advisor, LocalAdvisor, Reply};
+use policy_advice::baselines::regal::RegalRun;
+use policy_advice::baselines::{Horizon, Run};
+use policy_advice::domains::{self, combination_lock};
+use policy_advice::experiment::{self, Experiment, RunArgs};
+use policy_advice::grand_teacher::{GrandTeacherConfig, TieRule};
+use policy_advice::measures::IterationRecord;
+use policy_advice::mixing::{BetaSchedule, Construction, MixMode, MixingConfig, MixingRun};
+use policy_advice::policies::{Policy, PolicyKind};
+use policy_advice::regal::RegalConfig;
+use policy_advice::solver::{evaluate_deterministic, solve, SolveOptions};
+use std::sync::Arc;
+
+fn lock() -> Arc<policy_advice::mdp::Mdp> {
+    Arc::new(combination_lock::build(10))
+}
+
+fn teachers(m: &policy_advice::mdp::Mdp, kind: PolicyKind, k: usize) -> Vec<Policy> {
+    let sol = solve(m, &SolveOptions::default()).unwrap();
+    vec![Policy::build(&kind, m, &sol).unwrap(); k]
+}
+
+#[test]
+fn regal_alone_learns_the_lock_in_a_million_steps() {
+    let m = lock();
+    let sol = solve(&m, &SolveOptions::default()).unwrap();
+    // H = 1000 >= sp(h*) = 10; rewards known; the paper's radius (scale 1).
+    let config = RegalConfig::default();
+    assert!(config.span_bound >= sol.span);
+    let horizon = Horizon { iterations: 10, steps: 100_000, record_step_rewards: false };
+    let mut run = RegalRun::new(m.clone(), config, horizon, 0).unwrap();
+    let mut curve = Vec::new();
+    while let Some(r) = run.next_iteration() {
+        curve.push(r);
+    }
+    let last = curve.last().unwrap();
+    assert_eq!(last.cumulative_steps, 1_000_000);
+    assert!(
+        (last.average_reward - sol.gain).abs() <= 0.05,
+        "last 10% average {} vs lambda* {}",
+        last.average_reward,
+        sol.gain
+    );
+    // It did have to learn: the first 100,000 steps are far from optimal.
+    assert!(curve[0].average_reward < sol.gain - 0.5, "first iteration {}", curve[0].average_reward);
+    assert!(run.episodes() > 10, "UCRL2's rule started {} episodes", run.episodes());
+}
+
+/// Runs the mixing loop and returns its curve.
+fn mix(
+    m: &Arc<policy_advice::mdp::Mdp>,
+    config: MixingConfig,
+    policies: &[Policy],
+    budget: u64,
+    seed: u64,
+) -> Vec<IterationRecord> {
+    let mut run = MixingRun::new(m.clone(), config, seed).unwrap();
+    let mut advisor = LocalAdvisor::new(policies, budget);
+    run.run_to_end(&mut advisor).unwrap().to_vec()
+}
+
+#[test]
+fn advised_fraction_follows_beta() {
+    let m = lock();
+    let opt = teachers(&m, PolicyKind::Optimal, 10);
+    let config = MixingConfig { iterations: 6, steps: 20_000, ..MixingConfig::default() };
+    let curve = mix(&m, config, &opt, 11, 3);
+    for r in &curve {
+        let beta = 0.5f64.powi(r.iteration as i32);
+        assert_eq!(r.beta, beta);
+        let frac = r.advised_steps as f64 / r.steps as f64;
+        let sd = (beta * (1.0 - beta) / r.steps as f64).sqrt();
+        assert!((frac - beta).abs() < 4.0 * sd, "iteration {}: advised {frac} vs beta {beta} (sd {sd})", r.iteration);
+    }
+    // Every state was asked once, on its first visit: budgets |S| cover the task.
+    let last = curve.last().unwrap();
+    assert_eq!(last.advised_states, 11);
+    assert_eq!(last.budget_spent, vec![11; 10]);
+    assert_eq!(curve.iter().map(|r| r.query_rounds).sum::<u64>(), 11);
+
+    // Per-iteration mixing: one draw per iteration, so an iteration is advised throughout or not at all.
+    let config = MixingConfig { iterations: 12, steps: 500, mix: MixMode::PerIteration, ..MixingConfig::default() };
+    let curve = mix(&m, config, &opt, 11, 5);
+    for r in &curve {
+        assert!(r.advised_steps == 0 || r.advised_steps == r.steps, "iteration {}: {}", r.iteration, r.advised_steps);
+    }
+    assert!(curve.iter().any(|r| r.advised_steps > 0), "beta_1 = 1/2: some early iteration follows the teacher");
+}
+
+#[test]
+fn budgets_and_quorum_limit_the_advice() {
+    let m = lock();
+    let opt = teachers(&m, PolicyKind::Optimal, 4);
+    let config = MixingConfig { iterations: 3, steps: 2000, beta: BetaSchedule::Const(1.0), ..MixingConfig::default() };
+    let curve = mix(&m, config.clone(), &opt, 3, 1);
+    let last = curve.last().unwrap();
+    assert_eq!(last.advised_states, 3, "a budget of 3 covers 3 states");
+    assert_eq!(last.budget_spent, vec![3; 4]);
+    // More votes than teachers: never any advice.
+    let gt = GrandTeacherConfig { quorum: 5, tie: TieRule::Lowest };
+    let curve = mix(&m, MixingConfig { grand_teacher: gt, ..config }, &opt, 11, 1);
+    assert!(curve.iter().all(|r| r.advised_steps == 0));
+    // Every round's replies were final (actions), so no state is asked twice.
+    assert!(curve.iter().map(|r| r.query_rounds).sum::<u64>() <= 11);
+}
+
+#[test]
+fn offline_grand_teacher_is_built_before_the_first_step() {
+    let m = lock();
+    let opt = teachers(&m, PolicyKind::Optimal, 2);
+    let config = MixingConfig {
+        iterations: 2,
+        steps: 100,
+        construction: Construction::Offline { max_steps: 10_000_000 },
+        ..MixingConfig::default()
+    };
+    let mut run = MixingRun::new(m.clone(), config, 2).unwrap();
+    let mut advisor = LocalAdvisor::new(&opt, 11);
+    let first = run.run_iteration(&mut advisor).unwrap();
+    let report = *run.offline_report().unwrap();
+    assert!(report.complete && report.visited == 11 && report.advised == 11);
+    // A uniform walk needs many resets to reach the lock's end: at least 10 steps, usually far more.
+    assert!(report.steps >= 10);
+    assert_eq!(first.query_rounds, 11, "the rounds of the offline walk");
+    assert_eq!(first.cumulative_steps, 100, "the walk's steps are not part of the curve");
+    let second = run.run_iteration(&mut advisor).unwrap();
+    assert_eq!(second.query_rounds, 0);
+}
+
+/// The mixing loop with 10 optimal teachers has lower cumulative regret than REGAL.C alone, with
+/// the paper's settings (10 iterations of 200 steps, beta_i = 0.5^i, delta = 0.8, H = 1000,
+/// budgets |S|) over the paper's 10 trials, on each domain.
+#[test]
+fn optimal_teachers_lower_the_regret_on_every_domain() {
+    for domain in ["combination-lock", "grid-world", "block-dude"] {
+        let mut regrets = Vec::new();
+        for method in ["ours", "regal"] {
+            let mut args = RunArgs::for_domain(domain);
+            args.method = method.into();
+            let exp = Experiment::from_args(&args).unwrap();
+            let curves = exp.run_trials().unwrap();
+            assert_eq!(curves.len(), 10);
+            let mean: f64 =
+                curves.iter().map(|c| c.last().unwrap().regret(exp.lambda_star())).sum::<f64>() / curves.len() as f64;
+            regrets.push(mean);
+        }
+        assert!(regrets[0] < regrets[1], "{domain}: ours {} vs REGAL.C {}", regrets[0], regrets[1]);
+    }
+}
+
+/// With 10 worst teachers RLPA can only run the worst policy, so it earns exactly the worst
+/// teacher's gain; the mixing loop's beta_i vanishes and it converges like REGAL.C.
+#[test]
+fn worst_teachers_trap_rlpa_but_not_the_mixing_loop() {
+    for domain in ["combination-lock", "grid-world", "block-dude"] {
+        let m = domains::load(domain).unwrap();
+        let sol = solve(&m, &SolveOptions::default()).unwrap();
+        let worst = Policy::build(&PolicyKind::Worst, &m, &sol).unwrap();
+        let worst_gain = evaluate_deterministic(&m, &worst.actions).unwrap().start;
+        let mut args = RunArgs::for_domain(domain);
+        args.method = "rlpa".into();
+        args.teachers = "worst:10".into();
+        args.trials = 2;
+        let out = experiment::execute(&args).unwrap();
+        for c in &out.curves {
+            for r in c {
+                assert!((r.average_reward - worst_gain).abs() < 1e-9, "{domain}: {} vs {worst_gain}", r.average_reward);
+            }
+        }
+    }
+    // A long run on the lock: 20 iterations of 50,000 steps at the paper's radius.
+    let m = lock();
+    let worst = teachers(&m, PolicyKind::Worst, 10);
+    let config = MixingConfig { iterations: 20, steps: 50_000, ..MixingConfig::default() };
+    let ours = mix(&m, config, &worst, 11, 0);
+    let horizon = Horizon { iterations: 20, steps: 50_000, record_step_rewards: false };
+    let mut regal = RegalRun::new(m.clone(), RegalConfig::default(), horizon, 0).unwrap();
+    let mut last_regal = None;
+    while let Some(r) = regal.next_iteration() {
+        last_regal = Some(r);
+    }
+    let (a, b) = (ours.last().unwrap().average_reward, last_regal.unwrap().average_reward);
+    assert!(ours[0].average_reward < -0.9, "following worst teachers half the time first: {}", ours[0].average_reward);
+    assert!((a - b).abs() < 0.05, "last iteration: mixing {a} vs REGAL.C {b}");
+}
+
+#[test]
+fn a_resumed_run_reproduces_the_uninterrupted_one() {
+    let m = Arc::new(domains::load("grid-world").unwrap());
+    let sol = solve(&m, &SolveOptions::default()).unwrap();
+    let mut policies = vec![Policy::build(&PolicyKind::Optimal, &m, &sol).unwrap(); 3];
+    for seed in 0..4 {
+        policies.push(Policy::build(&PolicyKind::Random { seed }, &m, &sol).unwrap());
+    }
+    let config = MixingConfig {
+        iterations: 6,
+        steps: 300,
+        beta: BetaSchedule::Exp(0.7),
+        grand_teacher: GrandTeacherConfig { quorum: 2, tie: TieRule::Random { seed: 5 } },
+        regal: RegalConfig { confidence_scale: 0.1, ..RegalConfig::default() },
+        ..MixingConfig::default()
+    };
+    // Budgets of 40 < |S| = 103: some states end up without advice.
+    let mut whole = MixingRun::new(m.clone(), config.clone(), 17).unwrap();
+    let mut whole_adv = LocalAdvisor::new(&policies, 40);
+    whole.run_to_end(&mut whole_adv).unwrap();
+
+    for split in [0, 1, 3, 5] {
+        let mut first = MixingRun::new(m.clone(), config.clone(), 17).unwrap();
+        let mut adv = LocalAdvisor::new(&policies, 40);
+        for _ in 0..split {
+            first.run_iteration(&mut adv).unwrap();
+        }
+        let checkpoint = first.to_json();
+        let ledger = serde_json::to_string(&adv).unwrap();
+        drop(first);
+        let mut resumed = MixingRun::from_json(m.clone(), &checkpoint).unwrap();
+        let mut adv: LocalAdvisor = serde_json::from_str(&ledger).unwrap();
+        resumed.run_to_end(&mut adv).unwrap();
+        assert_eq!(
+            serde_json::to_string(resumed.records()).unwrap(),
+            serde_json::to_string(whole.records()).unwrap(),
+            "split after {split}"
+        );
+        assert_eq!(resumed.to_json(), whole.to_json(), "split after {split}");
+        assert_eq!(adv, whole_adv);
+    }
+    let last = whole.records().last().unwrap();
+    assert!(last.budget_spent.iter().all(|&b| b <= 40));
+    // A checkpoint is refused on another task.
+    let other = Arc::new(domains::load("grid-world:p=0.9").unwrap());
+    assert!(MixingRun::from_json(other, &whole.to_json()).is_err());
+}
+
+#[test]
+fn identical_seeds_give_identical_csv() {
+    let mut args = RunArgs::for_domain("combination-lock");
+    args.teachers = "random:6,optimal:2".into();
+    args.tie = "random:3".into();
+    args.trials = 3;
+    args.iterations = 4;
+    let a = experiment::execute(&args).unwrap().csv;
+    let b = experiment::execute(&args).unwrap().csv;
+    assert_eq!(a, b);
+    args.jobs = 2;
+    assert_eq!(experiment::execute(&args).unwrap().csv, a, "parallel trials give the same file");
+    args.seed = 1;
+    assert_ne!(experiment::execute(&args).unwrap().csv, a);
+    let lines: Vec<&str> = a.lines().collect();
+    assert_eq!(lines.len(), 1 + 3 * 4);
+    assert!(lines[0].starts_with("domain,method,teachers,trial,iteration,steps,total_reward,average_reward"));
+    assert!(lines[1].starts_with("combination-lock:n=10,ours,\"random:6,optimal:2\",0,1,200,"), "{}", lines[1]);
+    // budget_spent lists the 8 teachers.
+    assert_eq!(lines[4].rsplit(',').nth(1).unwrap().split(';').count(), 8, "{}", lines[4]);
+}
+
+#[test]
+fn every_method_runs_and_writes_its_rows() {
+    let dir = tempfile::tempdir().unwrap();
+    for method in ["ours", "regal", "rlpa", "reuse:0.3", "optimal", "early", "importance:0.1", "mistake"] {
+        let mut args = RunArgs::for_domain("combination-lock:n=4");
+        args.method = method.into();
+        args.trials = 2;
+        args.iterations = 3;
+        args.teachers = "optimal:2,worst:1".into();
+        args.quiet = true;
+        let path = dir.path().join(format!("{}.csv", method.replace(':', "_")));
+        args.csv = Some(path.clone());
+        let out = experiment::run(&args).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert_eq!(text, out.csv);
+        assert_eq!(text.lines().count(), 1 + 2 * 3, "{method}");
+        assert!(out.table.contains("lambda*"), "{method}");
+        if method == "optimal" {
+            let lambda = out.experiment.lambda_star();
+            for c in &out.curves {
+                // Over 600 steps the optimal policy's average is close to lambda* = 3/7.
+                let avg = c.last().unwrap().cumulative_reward / 600.0;
+                assert!((avg - lambda).abs() < 0.1, "{avg} vs {lambda}");
+            }
+        }
+    }
+}
+
+/// The learning code only needs the trait: an advisor that is down half the time still works,
+/// and states whose round failed are asked again.
+#[test]
+fn any_advisor_implementation_plugs_in() {
+    struct Flaky {
+        inner: LocalAdvisor,
+        calls: usize,
+    }
+    impl Advisor for Flaky {
+        fn n_teachers(&self) -> usize {
+            self.inner.n_teachers()
+        }
+        fn ask_all(&mut self, state: usize) -> Vec<Reply> {
+            self.calls += 1;
+            if self.calls % 2 == 1 {
+                vec![Reply::Unavailable("timeout".into()); self.n_teachers()]
+            } else {
+                self.inner.ask_all(state)
+            }
+        }
+    }
+    let m = lock();
+    let opt = teachers(&m, PolicyKind::Optimal, 3);
+    let mut adv = Flaky { inner: LocalAdvisor::new(&opt, 11), calls: 0 };
+    let advisor: &mut dyn Advisor = &mut adv;
+    let mut run = MixingRun::new(m.clone(), MixingConfig { iterations: 2, ..MixingConfig::default() }, 0).unwrap();
+    run.run_to_end(advisor).unwrap();
+    let g = run.grand_teacher().unwrap();
+    assert_eq!(g.counters()[0].unavailable as usize, adv.calls.div_ceil(2));
+    assert_eq!(g.rounds() as usize, adv.calls);
+    assert!(g.advised_states() > 0);
+}
