@@ -11,8 +11,15 @@
 //! Conventions: a pair never tried (empty support) may have any distribution, so all mass goes to
 //! the target state; so it does when `beta >= 2` (the ball then holds the whole simplex).
 //!
+//! [`extreme_value`] (the hot path, one fused pass over the support plus a selection of the
+//! next-worst entries while mass remains to move) and [`extreme_distribution`] (a separate,
+//! sorting implementation that returns the distribution) are checked against each other.
+//!
 //! The hot-path functions take a precomputed `rank` (position of each state when all states are
 //! sorted by increasing `u`, ties by state id) and a scratch buffer, and allocate nothing.
+
+/// Supports up to this size use repeated selection in the hot path; larger ones are sorted.
+const SELECTION_LIMIT: usize = 32;
 
 /// Which way the mass moves.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -110,9 +117,57 @@ pub fn extreme_value(
     if next.is_empty() || radius >= 2.0 {
         return u[target];
     }
-    let mut value: f64 = next.iter().zip(prob).map(|(&s, &q)| q * u[s as usize]).sum();
-    let add = shift(next, prob, radius, target, rank, dir, scratch, |i, t| value -= t * u[next[i] as usize]);
-    value + add * u[target]
+    if next.len() > SELECTION_LIMIT {
+        let mut value: f64 = next.iter().zip(prob).map(|(&s, &q)| q * u[s as usize]).sum();
+        let add = shift(next, prob, radius, target, rank, dir, scratch, |i, t| value -= t * u[next[i] as usize]);
+        return value + add * u[target];
+    }
+    // One fused pass: the expectation under P_hat, the target's mass and the first entry to lose mass.
+    let (mut dot, mut p_target) = (0.0, 0.0);
+    let (mut first, mut first_key) = (usize::MAX, u32::MAX);
+    for (i, (&s, &q)) in next.iter().zip(prob).enumerate() {
+        dot += q * u[s as usize];
+        if s as usize == target {
+            p_target += q;
+            continue;
+        }
+        let k = key(rank, s, dir);
+        if k < first_key {
+            first_key = k;
+            first = i;
+        }
+    }
+    let add = (0.5 * radius).min((1.0 - p_target).max(0.0));
+    if add <= 0.0 || first == usize::MAX {
+        return dot;
+    }
+    let mut value = dot + add * u[target];
+    if prob[first] >= add {
+        return value - add * u[next[first] as usize];
+    }
+    // The first entry is emptied; continue with the next ones in key order (keys are distinct:
+    // ranks are a permutation and the support's states are distinct).
+    value -= prob[first] * u[next[first] as usize];
+    let mut excess = add - prob[first];
+    let mut last = first_key;
+    while excess > 0.0 {
+        let (mut best, mut best_key) = (usize::MAX, u32::MAX);
+        for (i, &s) in next.iter().enumerate() {
+            let k = key(rank, s, dir);
+            if s as usize != target && k > last && k < best_key {
+                best_key = k;
+                best = i;
+            }
+        }
+        if best == usize::MAX {
+            break;
+        }
+        let t = prob[best].min(excess);
+        value -= t * u[next[best] as usize];
+        excess -= t;
+        last = best_key;
+    }
+    value
 }
 
 /// Ranks of all states by increasing `u` (ties by state id): `rank[s]` is the position of `s`.
@@ -230,10 +285,56 @@ mod tests {
         d.iter().map(|&(s, q)| q * u[s]).sum()
     }
 
+    fn check(u: &[f64], raw: &[(usize, f64)], radius: f64, mix: f64) -> Result<(), TestCaseError> {
+        let n = u.len();
+        let total: f64 = raw.iter().map(|e| e.1).sum();
+        let mut support: Vec<(usize, f64)> = raw.iter().map(|&(s, q)| (s % n, q / total)).collect();
+        support.sort_by_key(|e| e.0);
+        support.dedup_by(|b, a| {
+            if a.0 == b.0 {
+                a.1 += b.1;
+                true
+            } else {
+                false
+            }
+        });
+        let next: Vec<u32> = support.iter().map(|e| e.0 as u32).collect();
+        let prob: Vec<f64> = support.iter().map(|e| e.1).collect();
+        let (mut order, mut rank, mut scratch) = (Vec::new(), Vec::new(), Vec::new());
+        let (worst, best) = rank_states(u, &mut order, &mut rank);
+        for (dir, target, sign) in [(Direction::Optimistic, best, 1.0), (Direction::Pessimistic, worst, -1.0)] {
+            let d = extreme_distribution(&support, radius, u, dir);
+            let v = extreme_value(&next, &prob, radius, u, &rank, target, dir, &mut scratch);
+            prop_assert!((v - value_of(&d, u)).abs() < 1e-9, "{v} vs {}", value_of(&d, u));
+            let mass: f64 = d.iter().map(|e| e.1).sum();
+            prop_assert!((mass - 1.0).abs() < 1e-9);
+            let mut dense_d = vec![0.0; n];
+            let mut dense_p = vec![0.0; n];
+            for &(s, q) in &d {
+                dense_d[s] += q;
+            }
+            for &(s, q) in &support {
+                dense_p[s] += q;
+            }
+            let l1: f64 = dense_d.iter().zip(&dense_p).map(|(a, b)| (a - b).abs()).sum();
+            prop_assert!(l1 <= radius.min(2.0) + 1e-9);
+            // A competitor inside the ball: move mass `mix * radius / 2` from the support's first
+            // state to another state.
+            let (s0, q0) = support[0];
+            let m = (mix * radius / 2.0).min(q0);
+            let mut other = dense_p.clone();
+            other[s0] -= m;
+            other[(s0 + 1) % n] += m;
+            let vo: f64 = other.iter().zip(u).map(|(a, b)| a * b).sum();
+            prop_assert!(sign * v >= sign * vo - 1e-9);
+        }
+        Ok(())
+    }
+
     proptest! {
-        /// The allocation-free value agrees with the distribution, the distribution is in the
-        /// ball and the simplex, and it beats (or, pessimistically, undercuts) random members
-        /// of the ball.
+        /// The allocation-free value agrees with the (separately implemented) distribution, the
+        /// distribution is in the ball and the simplex, and it beats (or, pessimistically,
+        /// undercuts) other members of the ball. Small supports use the selection path.
         #[test]
         fn value_matches_distribution_and_is_extreme(
             u in prop::collection::vec(-10.0f64..10.0, 6),
@@ -241,36 +342,18 @@ mod tests {
             radius in 0.0f64..2.5,
             mix in 0.0f64..1.0,
         ) {
-            let total: f64 = raw.iter().map(|e| e.1).sum();
-            let mut support: Vec<(usize, f64)> = raw.iter().map(|&(s, q)| (s, q / total)).collect();
-            support.sort_by_key(|e| e.0);
-            support.dedup_by(|b, a| if a.0 == b.0 { a.1 += b.1; true } else { false });
-            let next: Vec<u32> = support.iter().map(|e| e.0 as u32).collect();
-            let prob: Vec<f64> = support.iter().map(|e| e.1).collect();
-            let (mut order, mut rank, mut scratch) = (Vec::new(), Vec::new(), Vec::new());
-            let (worst, best) = rank_states(&u, &mut order, &mut rank);
-            for (dir, target, sign) in [(Direction::Optimistic, best, 1.0), (Direction::Pessimistic, worst, -1.0)] {
-                let d = extreme_distribution(&support, radius, &u, dir);
-                let v = extreme_value(&next, &prob, radius, &u, &rank, target, dir, &mut scratch);
-                prop_assert!((v - value_of(&d, &u)).abs() < 1e-9);
-                let mass: f64 = d.iter().map(|e| e.1).sum();
-                prop_assert!((mass - 1.0).abs() < 1e-9);
-                let mut dense_d = [0.0; 6];
-                let mut dense_p = [0.0; 6];
-                for &(s, q) in &d { dense_d[s] += q; }
-                for &(s, q) in &support { dense_p[s] += q; }
-                let l1: f64 = dense_d.iter().zip(&dense_p).map(|(a, b)| (a - b).abs()).sum();
-                prop_assert!(l1 <= radius.min(2.0) + 1e-9);
-                // A competitor inside the ball: move mass `mix * radius / 2` from the support's
-                // first state to an arbitrary state.
-                let (s0, q0) = support[0];
-                let m = (mix * radius / 2.0).min(q0);
-                let mut other = dense_p;
-                other[s0] -= m;
-                other[(s0 + 1) % 6] += m;
-                let vo: f64 = other.iter().zip(&u).map(|(a, b)| a * b).sum();
-                prop_assert!(sign * v >= sign * vo - 1e-9);
-            }
+            check(&u, &raw, radius, mix)?;
+        }
+
+        /// The same with supports larger than the selection limit (the sorting path).
+        #[test]
+        fn large_supports_agree_too(
+            u in prop::collection::vec(-10.0f64..10.0, 80),
+            raw in prop::collection::vec((0usize..80, 0.01f64..1.0), 33..70),
+            radius in 0.0f64..2.5,
+            mix in 0.0f64..1.0,
+        ) {
+            check(&u, &raw, radius, mix)?;
         }
     }
 }
