@@ -70,7 +70,7 @@ enum Command {
         out: Option<PathBuf>,
     },
     /// Run a learning experiment (the mixing loop or a baseline) and print its learning curve.
-    Run(policy_advice::experiment::RunArgs),
+    Run(Box<policy_advice::experiment::RunArgs>),
 }
 
 /// Which task to work on.

@@ -318,3 +318,27 @@ fn any_advisor_implementation_plugs_in() {
     assert_eq!(g.rounds() as usize, adv.calls);
     assert!(g.advised_states() > 0);
 }
+
+/// The student daemon drives the run from a blocking thread: the run and its advisor are `Send`,
+/// and a run moved to another thread gives the same curve.
+#[test]
+fn the_run_moves_to_another_thread() {
+    fn send<T: Send>(_: &T) {}
+    let m = lock();
+    let opt = teachers(&m, PolicyKind::Optimal, 2);
+    let config = MixingConfig { iterations: 3, ..MixingConfig::default() };
+    let mut here = MixingRun::new(m.clone(), config.clone(), 8).unwrap();
+    let mut adv: Box<dyn Advisor> = Box::new(LocalAdvisor::new(&opt, 11));
+    here.run_to_end(adv.as_mut()).unwrap();
+    let mut there = MixingRun::new(m.clone(), config, 8).unwrap();
+    let mut adv: Box<dyn Advisor> = Box::new(LocalAdvisor::new(&opt, 11));
+    send(&there);
+    send(&adv);
+    let there = std::thread::spawn(move || {
+        there.run_to_end(adv.as_mut()).unwrap();
+        there
+    })
+    .join()
+    .unwrap();
+    assert_eq!(there.records(), here.records());
+}

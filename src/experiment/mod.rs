@@ -4,7 +4,7 @@
 //! ```text
 //! experiment run --domain <d> --teachers optimal:10 --method ours --trials 10 --seed 0 \
 //!     [--beta exp:0.5] [--mix per-step] [--iterations 10] [--steps 200] [--delta 0.8] \
-//!     [--span-bound 1000] [--confidence-scale 1] [--budget states|<n>] [--tie lowest] \
+//!     [--span-bound 1000] [--confidence-scale 1] [--epsilon ucrl|<e>] [--budget states|<n>] [--tie lowest] \
 //!     [--quorum 1] [--rewards known] [--grand-teacher online|offline[:<max-steps>]] \
 //!     [--replan iteration|episodes] \
 //!     [--csv out.csv] [--jobs 1] [--quiet]
@@ -121,6 +121,9 @@ pub struct RunArgs {
     /// Scale of the confidence radius (1 = the paper's).
     #[arg(long = "confidence-scale", default_value_t = 1.0)]
     pub confidence_scale: f64,
+    /// REGAL.C's stopping tolerance on sp(u_n+1 - u_n) (rescaled rewards): `ucrl` (1/sqrt(t)) or a number.
+    #[arg(long, default_value = "ucrl")]
+    pub epsilon: String,
     /// Budget per teacher: `states` (|S|) or a number.
     #[arg(long, default_value = "states")]
     pub budget: String,
@@ -281,7 +284,12 @@ impl Experiment {
                 }
             },
         };
+        let epsilon = match args.epsilon.as_str() {
+            "ucrl" => None,
+            e => Some(e.parse::<f64>().map_err(|_| invalid("epsilon", format!("{e:?}: expected ucrl or a number")))?),
+        };
         let regal = RegalConfig {
+            epsilon,
             span_bound: args.span_bound,
             delta: args.delta,
             confidence_scale: args.confidence_scale,

@@ -79,6 +79,9 @@ struct Scratch {
     /// Internal span bound H / (r_max - r_min) / tau.
     span_bound: f64,
     prepared: bool,
+    /// The task whose reward range is cached, and that range (lowest reward, width).
+    bounds_task: String,
+    bounds: (f64, f64),
 }
 
 /// The planner: the warm-start values (part of a checkpoint) and its buffers.
@@ -152,7 +155,11 @@ impl Planner {
     pub fn prepare(&mut self, mdp: &Mdp, counts: &Counts, config: &RegalConfig) {
         let sc = &mut self.scratch;
         let (n_s, n_a, t) = (mdp.n_states(), mdp.n_actions(), counts.total());
-        let (lo, width) = reward_width(mdp);
+        if sc.bounds_task != mdp.fingerprint() {
+            sc.bounds = reward_width(mdp);
+            sc.bounds_task = mdp.fingerprint().to_string();
+        }
+        let (lo, width) = sc.bounds;
         sc.offsets.clear();
         sc.next.clear();
         sc.prob.clear();
@@ -257,7 +264,7 @@ impl Planner {
         };
         // The policy is greedy with respect to the last u (the values the last sweep used).
         let (policy, mixed, infeasible) = self.extract(mdp, tau, th);
-        let (r_lo, width) = reward_width(mdp);
+        let (r_lo, width) = self.scratch.bounds;
         let min = self.scratch.lu.iter().copied().fold(f64::INFINITY, f64::min);
         let max = self.scratch.lu.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         for (a, &b) in self.u.iter_mut().zip(&self.scratch.lu) {
