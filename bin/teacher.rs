@@ -35,6 +35,12 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Serve a teacher policy (settings from flags, TEACHER_* environment variables or a TOML file).
+    #[command(
+        after_help = "Each setting comes from its flag, else its environment variable, else the --config file, else \
+        its default.\n\nExample:\n  teacher serve --domain grid-world --policy optimal --listen 127.0.0.1:50051 \
+        --ledger teacher-1.redb --budget states --metrics 127.0.0.1:9464\n\nOn startup it prints `listening on ADDR` \
+        on stdout. SIGINT/SIGTERM stop it gracefully: in-flight charges finish and are durable."
+    )]
     Serve(ServeArgs),
     /// Ask a teacher for its action in one or more states (charged the first time).
     Ask(AskArgs),
@@ -455,13 +461,14 @@ fn serve(args: ServeArgs) -> Result<()> {
         };
         let config = s.config;
         let teacher = tokio::task::spawn_blocking(move || Teacher::open(config)).await??;
+        // A closed stdout (a supervisor that stopped reading) must not stop the teacher.
         let mut out = std::io::stdout().lock();
-        writeln!(out, "listening on {}", listener.local_addr()?)?;
+        let _ = writeln!(out, "listening on {}", listener.local_addr()?);
         if let Some(m) = &metrics {
-            writeln!(out, "metrics on http://{}/metrics", m.local_addr()?)?;
+            let _ = writeln!(out, "metrics on http://{}/metrics", m.local_addr()?);
         }
-        writeln!(out, "task {} fingerprint {}", teacher.info().task, teacher.info().fingerprint)?;
-        out.flush()?;
+        let _ = writeln!(out, "task {} fingerprint {}", teacher.info().task, teacher.info().fingerprint);
+        let _ = out.flush();
         drop(out);
         teacher.serve(listener, metrics, shutdown_signal()).await?;
         Ok(())
@@ -667,6 +674,7 @@ fn bench_command(args: BenchArgs) -> Result<()> {
     // The load generator runs on one thread, like a student daemon's network loop; the other
     // core is left to the teacher.
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let load_before = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let report = rt.block_on(bench::run(&opts))?;
     drop(rt);
     println!(
@@ -686,6 +694,7 @@ fn bench_command(args: BenchArgs) -> Result<()> {
                 .to_string()))
             .unwrap_or_else(|| "unknown CPU".into())
     );
+    println!("load average before the run: {}", load_before.split_whitespace().take(3).collect::<Vec<_>>().join(" "));
     print!("{report}");
     drop(child);
     Ok(())
