@@ -72,6 +72,8 @@ enum Command {
         #[arg(long, short)]
         out: Option<PathBuf>,
     },
+    /// Run a learning experiment (the mixing loop or a baseline) and print its learning curve.
+    Run(Box<policy_advice::experiment::RunArgs>),
 }
 
 /// Settings of the demo.
@@ -262,6 +264,10 @@ fn main() -> Result<()> {
                 v["q"] = serde_json::json!(sol.q);
             }
             println!("{v}");
+            Ok(())
+        }
+        Command::Run(args) => {
+            policy_advice::experiment::run(&args)?;
             Ok(())
         }
         Command::Policy { task, kind, out } => {

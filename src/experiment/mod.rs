@@ -4,8 +4,9 @@
 //! ```text
 //! experiment run --domain <d> --teachers optimal:10 --method ours --trials 10 --seed 0 \
 //!     [--beta exp:0.5] [--mix per-step] [--iterations 10] [--steps 200] [--delta 0.8] \
-//!     [--span-bound 1000] [--confidence-scale 1] [--budget states|<n>] [--tie lowest] \
+//!     [--span-bound 1000] [--confidence-scale 1] [--epsilon ucrl|<e>] [--budget states|<n>] [--tie lowest] \
 //!     [--quorum 1] [--rewards known] [--grand-teacher online|offline[:<max-steps>]] \
+//!     [--replan iteration|episodes] \
 //!     [--csv out.csv] [--jobs 1] [--quiet]
 //! ```
 //!
@@ -21,7 +22,7 @@ pub mod csv;
 pub mod teachers;
 
 use crate::advisor::LocalAdvisor;
-use crate::baselines::advising::{AdvisingRule, AdvisingRun};
+use crate::baselines::advising::{AdvisingConfig, AdvisingRule, AdvisingRun};
 use crate::baselines::optimal::OptimalRun;
 use crate::baselines::regal::RegalRun;
 use crate::baselines::rlpa::{RlpaConfig, RlpaRun};
@@ -120,6 +121,9 @@ pub struct RunArgs {
     /// Scale of the confidence radius (1 = the paper's).
     #[arg(long = "confidence-scale", default_value_t = 1.0)]
     pub confidence_scale: f64,
+    /// REGAL.C's stopping tolerance on sp(u_n+1 - u_n) (rescaled rewards): `ucrl` (1/sqrt(t)) or a number.
+    #[arg(long, default_value = "ucrl")]
+    pub epsilon: String,
     /// Budget per teacher: `states` (|S|) or a number.
     #[arg(long, default_value = "states")]
     pub budget: String,
@@ -132,6 +136,9 @@ pub struct RunArgs {
     /// known or estimated rewards.
     #[arg(long, default_value = "known")]
     pub rewards: String,
+    /// When the mixing loop replans REGAL.C: iteration (Algorithm 3) or episodes (also on UCRL2's rule).
+    #[arg(long, default_value = "iteration")]
+    pub replan: String,
     /// online, or offline[:<max-steps>] (Algorithm 2 first).
     #[arg(long = "grand-teacher", default_value = "online")]
     pub grand_teacher: String,
@@ -277,7 +284,12 @@ impl Experiment {
                 }
             },
         };
+        let epsilon = match args.epsilon.as_str() {
+            "ucrl" => None,
+            e => Some(e.parse::<f64>().map_err(|_| invalid("epsilon", format!("{e:?}: expected ucrl or a number")))?),
+        };
         let regal = RegalConfig {
+            epsilon,
             span_bound: args.span_bound,
             delta: args.delta,
             confidence_scale: args.confidence_scale,
@@ -292,6 +304,7 @@ impl Experiment {
             regal,
             grand_teacher: GrandTeacherConfig { quorum: args.quorum, tie },
             construction,
+            replan: args.replan.parse()?,
             record_step_rewards: false,
         };
         mixing.validate()?;
@@ -372,7 +385,8 @@ impl Experiment {
             }
             Method::Advising(rule) => {
                 let q = &self.solution.q;
-                let mut run = AdvisingRun::new(mdp, &policies[0], q, rule, self.budget, regal, self.horizon(), seed)?;
+                let config = AdvisingConfig { rule, budget: self.budget, regal, horizon: self.horizon() };
+                let mut run = AdvisingRun::new(mdp, &policies[0], q, config, seed)?;
                 drain(&mut run);
             }
         }
