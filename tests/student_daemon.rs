@@ -56,7 +56,7 @@ impl Teachers {
             let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
             t.addrs.push(format!("http://{}", listener.local_addr().unwrap()));
             let mut config = TeacherConfig::new(domain, policy.clone(), dir.join(format!("t{i}.redb")));
-            config.budget = budget.clone();
+            config.budget = budget;
             let (tx, rx) = oneshot::channel::<()>();
             t.stops.push(tx);
             t.tasks.push(tokio::spawn(service::serve(listener, config, async {
@@ -104,7 +104,7 @@ async fn grpc_result_equals_in_process_result() {
         .unwrap();
     let exp = Experiment::from_args(&args).unwrap();
     let local = exp.run_trial(0).unwrap();
-    assert_eq!(report.csv, to_csv(&exp, &[local.clone()]), "gRPC and in-process runs differ");
+    assert_eq!(report.csv, to_csv(&exp, std::slice::from_ref(&local)), "gRPC and in-process runs differ");
     assert_eq!(std::fs::read_to_string(dir.path().join("exact/curve.csv")).unwrap(), report.csv);
     for f in ["curve.json", "grand_teacher.json", "summary.json", "checkpoint.json"] {
         assert!(dir.path().join("exact").join(f).exists(), "{f} missing");

@@ -314,6 +314,8 @@ impl RemoteAdvisor {
         }
     }
 
+    // The loop over teacher indices both mutates a teacher and borrows `self` to build its query.
+    #[allow(clippy::needless_range_loop)]
     async fn round(&mut self, state: usize) -> Vec<Reply> {
         let now = Instant::now();
         let n = self.teachers.len();
