@@ -156,7 +156,8 @@ pub enum Entry {
 pub struct TeacherCounters {
     /// Action replies that took part in a vote.
     pub votes: u64,
-    /// Replies that cost a unit of budget.
+    /// Budget units spent: states this teacher answered (its first answer for a state is the
+    /// one its ledger charges; a re-ask is free).
     pub charged: u64,
     /// `Exhausted` replies.
     pub exhausted: u64,
@@ -185,6 +186,10 @@ pub struct GrandTeacher {
     config: GrandTeacherConfig,
     entries: Vec<Entry>,
     counters: Vec<TeacherCounters>,
+    /// States that will be asked again (below quorum), with the teachers that already answered
+    /// them: their next answer is free and must not be counted as spent again.
+    #[serde(default)]
+    answered: std::collections::BTreeMap<usize, Vec<usize>>,
     rounds: u64,
     rng: Pcg64,
 }
@@ -209,6 +214,7 @@ impl GrandTeacher {
             config,
             entries: vec![Entry::Unasked; n_states],
             counters: vec![TeacherCounters::default(); n_teachers],
+            answered: Default::default(),
             rounds: 0,
             rng: seeding::rng(seeding::derive(seed, rule_seed), seeding::streams::TIES),
         })
@@ -247,12 +253,19 @@ impl GrandTeacher {
         self.rounds += 1;
         let mut votes = Vec::with_capacity(self.counters.len());
         let mut retry = false;
+        let answered_before = self.answered.remove(&state).unwrap_or_default();
+        let mut answered = Vec::new();
         for (i, c) in self.counters.iter_mut().enumerate() {
             match replies.get(i) {
-                Some(Reply::Action { action, charged }) => {
-                    if *charged {
+                Some(Reply::Action { action, .. }) => {
+                    // A teacher spends one unit on its first answer for a state (DESIGN §4).
+                    // Counting first answers, rather than the replies flagged `charged`, gives
+                    // the ledger's count even when a charged reply was lost, and the same count
+                    // after a student resumes from a checkpoint and re-asks for free.
+                    if !answered_before.contains(&i) {
                         c.charged += 1;
                     }
+                    answered.push(i);
                     if mdp.pair_of(state, *action).is_some() {
                         c.votes += 1;
                         votes.push((i, *action));
@@ -273,6 +286,10 @@ impl GrandTeacher {
                 None => Entry::NoAdvice,
             }
         } else if retry {
+            answered.extend(answered_before);
+            answered.sort_unstable();
+            answered.dedup();
+            self.answered.insert(state, answered);
             Entry::Unasked
         } else {
             Entry::NoAdvice
@@ -333,7 +350,7 @@ impl GrandTeacher {
         self.rounds * self.counters.len() as u64
     }
 
-    /// Budget units spent per teacher, as seen by the student (charged replies).
+    /// Budget units spent per teacher, as seen by the student (states each teacher answered).
     pub fn budget_spent(&self) -> Vec<u64> {
         self.counters.iter().map(|c| c.charged).collect()
     }
@@ -414,8 +431,8 @@ mod tests {
         // Round 2: both answer (teacher 1's re-ask is free): tie, first teacher wins.
         assert_eq!(g.consult(&m, 0, &mut adv), Some(0));
         // Teacher 0 charged its unit in round 1, but that reply was lost: the student saw the
-        // free re-ask only. The ledger has both units spent.
-        assert_eq!(g.budget_spent(), vec![0, 1]);
+        // free re-ask only. Counting first answers still gives the ledger's count.
+        assert_eq!(g.budget_spent(), vec![1, 1]);
         assert_eq!(adv.inner.spent(), vec![1, 1]);
         // Both budgets are now spent: state 1 gets two final Exhausted replies, no retry.
         assert_eq!(g.consult(&m, 1, &mut adv), None);
