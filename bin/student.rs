@@ -154,30 +154,21 @@ impl RunCommand {
     }
 
     fn config(&self) -> Result<StudentConfig> {
-        let learner = RunArgs {
-            domain: self.domain.clone(),
-            teachers: String::new(),
-            method: self.method.clone(),
-            trials: 1,
-            seed: self.seed,
-            beta: self.beta.clone(),
-            mix: self.mix.clone(),
-            iterations: self.iterations,
-            steps: self.steps,
-            delta: self.delta,
-            span_bound: self.span_bound,
-            confidence_scale: self.confidence_scale,
-            epsilon: "ucrl".into(),
-            budget: "states".into(),
-            tie: self.tie.clone(),
-            quorum: self.quorum,
-            rewards: self.rewards.clone(),
-            grand_teacher: "online".into(),
-            replan: "iteration".into(),
-            csv: None,
-            jobs: 1,
-            quiet: true,
-        };
+        let mut learner = RunArgs::for_domain(&self.domain);
+        learner.method = self.method.clone();
+        learner.trials = 1;
+        learner.seed = self.seed;
+        learner.beta = self.beta.clone();
+        learner.mix = self.mix.clone();
+        learner.iterations = self.iterations;
+        learner.steps = self.steps;
+        learner.delta = self.delta;
+        learner.span_bound = self.span_bound;
+        learner.confidence_scale = self.confidence_scale;
+        learner.tie = self.tie.clone();
+        learner.quorum = self.quorum;
+        learner.rewards = self.rewards.clone();
+        learner.quiet = true;
         let tls = if self.tls_ca.is_some() || self.tls_cert.is_some() || self.tls_domain.is_some() {
             Some(ClientTls {
                 ca: self.tls_ca.as_ref().map(read).transpose()?,

@@ -94,30 +94,16 @@ pub struct DemoReport {
 }
 
 fn learner(o: &DemoOptions, method: &str) -> RunArgs {
-    RunArgs {
-        domain: o.domain.clone(),
-        teachers: format!("{}:{}", o.policy, o.teachers),
-        method: method.into(),
-        trials: o.trials,
-        seed: o.seed,
-        beta: o.beta.clone(),
-        mix: "per-step".into(),
-        iterations: o.iterations,
-        steps: o.steps,
-        delta: 0.8,
-        span_bound: 1000.0,
-        confidence_scale: 1.0,
-        epsilon: "ucrl".into(),
-        budget: "states".into(),
-        tie: "lowest".into(),
-        quorum: 1,
-        rewards: "known".into(),
-        grand_teacher: "online".into(),
-        replan: "iteration".into(),
-        csv: None,
-        jobs: 1,
-        quiet: true,
-    }
+    let mut args = RunArgs::for_domain(&o.domain);
+    args.teachers = format!("{}:{}", o.policy, o.teachers);
+    args.method = method.into();
+    args.trials = o.trials;
+    args.seed = o.seed;
+    args.beta = o.beta.clone();
+    args.iterations = o.iterations;
+    args.steps = o.steps;
+    args.quiet = true;
+    args
 }
 
 fn mean(curves: &[Vec<IterationRecord>], i: usize, f: impl Fn(&IterationRecord) -> f64) -> f64 {
