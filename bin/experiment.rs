@@ -233,6 +233,13 @@ fn domains_table(specs: &[String], as_json: bool) -> Result<()> {
 }
 
 fn main() -> Result<()> {
+    // Behave like other Unix tools when the reader of stdout goes away (`experiment | head`):
+    // end quietly instead of panicking in println!.
+    #[cfg(unix)]
+    // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = Cli::parse();
     let command = cli.command.unwrap_or_else(|| Command::Demo(DemoArgs::default()));
     match command {

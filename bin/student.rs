@@ -240,6 +240,13 @@ async fn shutdown_signal() {
 }
 
 fn main() -> Result<()> {
+    // Behave like other Unix tools when the reader of stdout goes away (`experiment | head`):
+    // end quietly instead of panicking in println!.
+    #[cfg(unix)]
+    // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_env_filter(
