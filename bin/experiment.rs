@@ -4,6 +4,7 @@
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 use policy_advice::domains;
+use policy_advice::evaluation::{self, manifest::Manifest};
 use policy_advice::mdp::{json, Mdp};
 use policy_advice::policies::{Policy, PolicyKind};
 use policy_advice::solver::{evaluate_deterministic, solve, SolveOptions};
@@ -74,6 +75,23 @@ enum Command {
     },
     /// Run a learning experiment (the mixing loop or a baseline) and print its learning curve.
     Run(Box<policy_advice::experiment::RunArgs>),
+    /// The paper's Figure 1: every method on every domain, CSVs, plots and a manifest.
+    Figure1(Box<evaluation::figure1::Figure1Args>),
+    /// The regret ratio rho of the grand teacher vs REGAL.C beside Theorem 2's factor.
+    Rho(Box<evaluation::rho::RhoOptions>),
+    /// The negative-transfer test of Section 5 (a source policy as teacher on a target task).
+    Transfer(Box<evaluation::transfer::TransferOptions>),
+    /// A sharded sweep over (domain, teachers, method, beta, budget, seed).
+    Sweep(Box<evaluation::sweep::SweepOptions>),
+    /// Merge sweep shards into one CSV ordered by grid point.
+    Merge {
+        /// Shard CSV files.
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        /// Output CSV.
+        #[arg(long, short)]
+        out: PathBuf,
+    },
 }
 
 /// Settings of the demo.
@@ -268,6 +286,31 @@ fn main() -> Result<()> {
         }
         Command::Run(args) => {
             policy_advice::experiment::run(&args)?;
+            Ok(())
+        }
+        Command::Figure1(args) => {
+            let fig = evaluation::figure1::run(&args.options(&Manifest::command_line()))?;
+            println!("{}\nruns took {:.2} s; wrote {} files to {}", fig.summary, fig.run_seconds, fig.files.len(), args.out.display());
+            Ok(())
+        }
+        Command::Rho(args) => {
+            evaluation::rho::run(&args, &Manifest::command_line())?;
+            print!("{}", std::fs::read_to_string(args.out.join("rho.md"))?);
+            Ok(())
+        }
+        Command::Transfer(args) => {
+            let report = evaluation::transfer::run(&args, &Manifest::command_line())?;
+            print!("{}", evaluation::transfer::markdown(&report));
+            Ok(())
+        }
+        Command::Sweep(args) => {
+            let path = evaluation::sweep::run(&args, &Manifest::command_line())?;
+            println!("wrote {}", path.display());
+            Ok(())
+        }
+        Command::Merge { files, out } => {
+            let rows = evaluation::sweep::merge(&files, &out)?;
+            println!("merged {} files, {rows} rows, into {}", files.len(), out.display());
             Ok(())
         }
         Command::Policy { task, kind, out } => {

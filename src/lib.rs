@@ -13,6 +13,7 @@
 //! * [`baselines`]: the optimal policy, REGAL.C alone, RLPA, policy reuse, budgeted advising;
 //! * [`measures`]: rewards, regret, the regret ratio with its empirical-Bernstein interval;
 //! * [`experiment`]: the library side of `experiment run` (method dispatch, tables, CSV);
+//! * [`evaluation`]: the paper's evaluation: Figure 1 (in-process or gRPC), rho, negative transfer, sweeps;
 //! * [`student`]: the student daemon: live teachers over gRPC, checkpoints, status, outputs;
 //! * [`demo`]: the networked demo of `cargo run --release`;
 //! * [`seeding`]: reproducible seeds for every random choice;
@@ -28,6 +29,7 @@ pub mod baselines;
 pub mod cli_config;
 pub mod demo;
 pub mod domains;
+pub mod evaluation;
 pub mod experiment;
 pub mod grand_teacher;
 pub mod http;

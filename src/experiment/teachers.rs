@@ -75,11 +75,18 @@ pub fn build_group(
     solution: &Solution,
     trial_seed: u64,
 ) -> Result<Vec<Policy>, PolicyError> {
+    group_kinds(items, trial_seed)?.iter().map(|k| Policy::build(k, mdp, solution)).collect()
+}
+
+/// The policy kinds of a group's teachers for one trial, in configuration order, with the seeds
+/// [`build_group`] derives for random kinds (so a teacher server given one of these kinds serves
+/// exactly the policy an in-process run builds).
+pub fn group_kinds(items: &[TeacherItem], trial_seed: u64) -> Result<Vec<PolicyKind>, PolicyError> {
     let mut out = Vec::with_capacity(group_size(items));
     for item in items {
         for _ in 0..item.count {
             let seed = seeding::derive(trial_seed, seeding::streams::TEACHERS + out.len() as u64);
-            out.push(Policy::build(&kind_for(&item.kind, seed)?, mdp, solution)?);
+            out.push(kind_for(&item.kind, seed)?);
         }
     }
     Ok(out)

@@ -1,0 +1,510 @@
+//! `experiment figure1`: the paper's Figure 1. For each domain (combination lock, grid world,
+//! Block Dude): the mixing loop with 10 optimal, 10 worst and 10 random teachers; REGAL.C alone;
+//! the optimal policy; RLPA with each teacher group; averaged over trials with standard errors.
+//!
+//! * `--horizon paper` (default): 10 iterations of 200 steps, beta_i = 0.5^i, delta = 0.8,
+//!   H = 1000, budgets |S| (DESIGN §6).
+//! * `--horizon long`: 20 iterations of 5,000 steps (100,000 steps; a fixed iteration length,
+//!   so the mixing loop replans REGAL.C 20 times, Algorithm 3; REGAL.C alone still replans on
+//!   UCRL2's doubling rule inside). `--iterations` / `--steps` override either horizon.
+//! * `--transport grpc`: every teacher of the mixing loop is a real gRPC teacher server
+//!   ([`crate::service::serve`]) on its own `127.0.0.1:0` port with its own ledger, and each trial's
+//!   student talks to them through [`crate::student::remote::RemoteAdvisor`] (the student daemon's
+//!   advisor) with `early_close: false`, so every teacher is asked and charged exactly as
+//!   in-process. One set of servers per (domain, group, distinct policy set): optimal and worst
+//!   groups share one set over all trials; random groups, whose ten policies are drawn from each
+//!   trial's seed, get one set per trial. Each trial is its own student id, so budgets are per
+//!   trial. The mixing run itself is seeded with the same trial seed as in-process, so the two
+//!   transports give byte-identical CSVs (tested). REGAL.C, the optimal policy and RLPA do not
+//!   ask teachers per state (RLPA executes whole policies) and run in-process in both transports.
+//!
+//! Outputs in `--out`: `curves.csv` (every trial and iteration, the columns of `experiment run`),
+//! `average_reward.{csv,svg,png}` (mean ± s.e. per iteration, one panel per domain, lambda* as a
+//! reference line), `regret.{csv,svg,png}` (cumulative regret against steps on log-log axes with
+//! a sqrt(T) guide), `summary.{csv,md}` (final-iteration average reward and regret against
+//! lambda*) and `manifest.json`.
+
+use super::manifest::{trial_seeds, Manifest};
+use super::{invalid, paper_args, per_iteration, progress, series, setting_label, write_file, EvalError, SettingResult};
+use crate::experiment::{csv::to_csv, teachers, Experiment, Method};
+use crate::measures::IterationRecord;
+use crate::mixing::MixingRun;
+use crate::plot::{self, Panel};
+use crate::service::{self, BudgetSpec, TeacherConfig};
+use crate::student::remote::{RemoteAdvisor, RemoteOptions};
+use serde_json::json;
+use std::collections::HashMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// The three domains of the paper.
+pub const DOMAINS: [&str; 3] = ["combination-lock", "grid-world", "block-dude"];
+/// The paper's three teacher groups.
+pub const GROUPS: [&str; 3] = ["optimal:10", "worst:10", "random:10"];
+
+/// How the mixing loop reaches its teachers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Transport {
+    /// In-process teachers ([`crate::advisor::LocalAdvisor`]).
+    Local,
+    /// Teacher servers on loopback, students over gRPC.
+    Grpc,
+}
+
+impl FromStr for Transport {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "local" => Ok(Transport::Local),
+            "grpc" => Ok(Transport::Grpc),
+            _ => Err(format!("{s:?}: expected local or grpc")),
+        }
+    }
+}
+
+impl std::fmt::Display for Transport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Transport::Local => "local",
+            Transport::Grpc => "grpc",
+        })
+    }
+}
+
+/// Settings of `experiment figure1`.
+#[derive(Clone, Debug)]
+pub struct Figure1Options {
+    /// Domain specs (default: the paper's three).
+    pub domains: Vec<String>,
+    /// Teacher groups (default: the paper's three).
+    pub groups: Vec<String>,
+    /// Transport of the mixing loop's teachers.
+    pub transport: Transport,
+    /// Trials per setting.
+    pub trials: usize,
+    /// Seed of the whole figure.
+    pub seed: u64,
+    /// Trials run in parallel (in-process settings; results do not depend on it).
+    pub jobs: usize,
+    /// `paper` or `long`.
+    pub horizon: String,
+    /// Override of the horizon's iterations.
+    pub iterations: Option<usize>,
+    /// Override of the horizon's steps per iteration.
+    pub steps: Option<u64>,
+    /// Output folder.
+    pub out: PathBuf,
+    /// Progress bar on stderr.
+    pub progress: bool,
+    /// The command line recorded in the manifest.
+    pub command: String,
+}
+
+impl Default for Figure1Options {
+    fn default() -> Self {
+        Figure1Options {
+            domains: DOMAINS.iter().map(|s| s.to_string()).collect(),
+            groups: GROUPS.iter().map(|s| s.to_string()).collect(),
+            transport: Transport::Local,
+            trials: 10,
+            seed: 0,
+            jobs: 1,
+            horizon: "paper".into(),
+            iterations: None,
+            steps: None,
+            out: PathBuf::from("results/figure1"),
+            progress: false,
+            command: String::new(),
+        }
+    }
+}
+
+impl Figure1Options {
+    /// Iterations and steps per iteration of the chosen horizon (with the overrides).
+    pub fn schedule(&self) -> Result<(usize, u64), EvalError> {
+        let (i, s) = match self.horizon.as_str() {
+            "paper" => (10, 200),
+            "long" => (20, 5_000),
+            h => return Err(invalid("horizon", format!("{h:?}: expected paper or long"))),
+        };
+        Ok((self.iterations.unwrap_or(i), self.steps.unwrap_or(s)))
+    }
+
+    /// The (method, teachers) settings of one domain, in the figure's order.
+    pub fn settings(&self) -> Vec<(String, String)> {
+        let mut v: Vec<(String, String)> = self.groups.iter().map(|g| ("ours".to_string(), g.clone())).collect();
+        v.push(("regal".into(), "optimal:10".into()));
+        v.push(("optimal".into(), "optimal:10".into()));
+        v.extend(self.groups.iter().map(|g| ("rlpa".to_string(), g.clone())));
+        v
+    }
+}
+
+/// The command line of `experiment figure1`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct Figure1Args {
+    /// local (in-process teachers) or grpc (teacher servers on loopback, students over gRPC).
+    #[arg(long, default_value = "local")]
+    pub transport: Transport,
+    /// Trials per setting.
+    #[arg(long, default_value_t = 10)]
+    pub trials: usize,
+    /// Output folder.
+    #[arg(long, default_value = "results/figure1")]
+    pub out: PathBuf,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Trials in parallel (in-process settings).
+    #[arg(long, default_value_t = 1)]
+    pub jobs: usize,
+    /// paper (10 x 200 steps) or long (20 x 5,000 steps).
+    #[arg(long, default_value = "paper")]
+    pub horizon: String,
+    /// Override the horizon's iterations.
+    #[arg(long)]
+    pub iterations: Option<usize>,
+    /// Override the horizon's steps per iteration.
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Domains (default: the paper's three).
+    #[arg(long = "domain", default_values = DOMAINS)]
+    pub domains: Vec<String>,
+    /// Teacher groups (default: the paper's three).
+    #[arg(long = "teachers", default_values = GROUPS)]
+    pub groups: Vec<String>,
+    /// Hide the progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+impl Figure1Args {
+    /// The options these arguments select, with `command` recorded in the manifest.
+    pub fn options(&self, command: &str) -> Figure1Options {
+        Figure1Options {
+            domains: self.domains.clone(),
+            groups: self.groups.clone(),
+            transport: self.transport,
+            trials: self.trials,
+            seed: self.seed,
+            jobs: self.jobs,
+            horizon: self.horizon.clone(),
+            iterations: self.iterations,
+            steps: self.steps,
+            out: self.out.clone(),
+            progress: !self.quiet,
+            command: command.into(),
+        }
+    }
+}
+
+/// The figure's results: per domain, its settings' results.
+#[derive(Clone, Debug)]
+pub struct Figure1 {
+    /// (domain spec, results in [`Figure1Options::settings`] order).
+    pub domains: Vec<(String, Vec<SettingResult>)>,
+    /// Files written.
+    pub files: Vec<PathBuf>,
+    /// The summary table (markdown).
+    pub summary: String,
+    /// Wall time of the runs (seconds, outputs excluded).
+    pub run_seconds: f64,
+}
+
+/// Run the figure and write its outputs.
+pub fn run(o: &Figure1Options) -> Result<Figure1, EvalError> {
+    let manifest = Manifest::start(o.command.clone());
+    if o.trials == 0 {
+        return Err(invalid("trials", "must be at least 1"));
+    }
+    if o.jobs == 0 {
+        return Err(invalid("jobs", "must be at least 1"));
+    }
+    let (iterations, steps) = o.schedule()?;
+    let settings = o.settings();
+    // Validate every setting before any work.
+    let mut experiments = Vec::new();
+    for d in &o.domains {
+        let mut row = Vec::new();
+        for (method, group) in &settings {
+            let mut a = paper_args(d, method, group, o.trials, o.seed);
+            a.iterations = iterations;
+            a.steps = steps;
+            a.jobs = o.jobs;
+            row.push(Experiment::from_args(&a)?);
+        }
+        experiments.push((d.clone(), row));
+    }
+    let runtime = match o.transport {
+        Transport::Grpc => Some(tokio::runtime::Runtime::new().map_err(|e| EvalError::Transport(e.to_string()))?),
+        Transport::Local => None,
+    };
+    let ledgers = o.out.join(".ledgers");
+    let total = (o.domains.len() * settings.len() * o.trials) as u64;
+    let bar = progress(total, o.progress, "trials");
+    let clock = std::time::Instant::now();
+    let mut domains = Vec::new();
+    for (di, (d, row)) in experiments.into_iter().enumerate() {
+        let mut results = Vec::new();
+        for (si, exp) in row.into_iter().enumerate() {
+            let (method, group) = &settings[si];
+            bar.set_message(format!("{d}: {}", setting_label(method, group)));
+            let curves = match (&runtime, exp.method) {
+                (Some(rt), Method::Ours) => {
+                    let dir = ledgers.join(format!("d{di}-s{si}"));
+                    let r = rt.block_on(grpc_curves(&exp, &d, &dir, &bar));
+                    let _ = std::fs::remove_dir_all(&dir);
+                    r?
+                }
+                _ => {
+                    let c = exp.run_trials()?;
+                    bar.inc(o.trials as u64);
+                    c
+                }
+            };
+            results.push(SettingResult { label: setting_label(method, group), experiment: exp, curves });
+        }
+        domains.push((d, results));
+    }
+    let run_seconds = clock.elapsed().as_secs_f64();
+    bar.finish_and_clear();
+    drop(runtime);
+    let _ = std::fs::remove_dir_all(&ledgers);
+    let mut fig = Figure1 { domains, files: Vec::new(), summary: String::new(), run_seconds };
+    write_outputs(o, &mut fig, iterations, steps)?;
+    let config = json!({
+        "command": "figure1",
+        "domains": o.domains,
+        "groups": o.groups,
+        "settings": settings.iter().map(|(m, g)| json!({"method": m, "teachers": g})).collect::<Vec<_>>(),
+        "transport": o.transport.to_string(),
+        "horizon": o.horizon,
+        "iterations": iterations,
+        "steps": steps,
+        "trials": o.trials,
+        "jobs": o.jobs,
+        "beta": "exp:0.5", "mix": "per-step", "delta": 0.8, "span_bound": 1000.0, "confidence_scale": 1.0,
+        "epsilon": "ucrl", "budget": "states", "tie": "lowest", "quorum": 1, "rewards": "known",
+        "grand_teacher": "online", "replan": "iteration",
+        "run_seconds": run_seconds,
+    });
+    let path = o.out.join("manifest.json");
+    manifest.finish(&path, config, trial_seeds(o.seed, o.trials))?;
+    fig.files.push(path);
+    Ok(fig)
+}
+
+/// The mixing loop's trials of `exp` with its teachers as gRPC servers on loopback.
+async fn grpc_curves(
+    exp: &Experiment,
+    domain: &str,
+    ledgers: &Path,
+    bar: &indicatif::ProgressBar,
+) -> Result<Vec<Vec<IterationRecord>>, EvalError> {
+    let transport = |e: &dyn std::fmt::Display| EvalError::Transport(e.to_string());
+    let _ = std::fs::remove_dir_all(ledgers);
+    std::fs::create_dir_all(ledgers)
+        .map_err(|e| EvalError::File { path: ledgers.display().to_string(), message: e.to_string() })?;
+    let mut sets: HashMap<Vec<String>, Vec<String>> = HashMap::new();
+    let mut stops = Vec::new();
+    let mut servers = Vec::new();
+    let mut curves = Vec::new();
+    let mut outcome: Result<(), EvalError> = Ok(());
+    for trial in 0..exp.trials {
+        let seed = crate::seeding::trial_seed(exp.seed, trial as u64);
+        let kinds = match teachers::group_kinds(&exp.group, seed) {
+            Ok(k) => k,
+            Err(e) => {
+                outcome = Err(invalid("teachers", e.to_string()));
+                break;
+            }
+        };
+        let key: Vec<String> = kinds.iter().map(ToString::to_string).collect();
+        if !sets.contains_key(&key) {
+            let mut addrs = Vec::new();
+            for kind in &kinds {
+                let listener = match tokio::net::TcpListener::bind("127.0.0.1:0").await {
+                    Ok(l) => l,
+                    Err(e) => {
+                        outcome = Err(transport(&e));
+                        break;
+                    }
+                };
+                let addr = listener.local_addr().map_err(|e| transport(&e))?;
+                addrs.push(format!("http://{addr}"));
+                let mut config =
+                    TeacherConfig::new(domain, kind.clone(), ledgers.join(format!("teacher-{}.redb", servers.len())));
+                config.budget = BudgetSpec::Fixed(exp.budget);
+                let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+                stops.push(tx);
+                servers.push(tokio::spawn(service::serve(listener, config, async {
+                    let _ = rx.await;
+                })));
+            }
+            if outcome.is_err() {
+                break;
+            }
+            sets.insert(key.clone(), addrs);
+        }
+        let addrs = sets[&key].clone();
+        let options = RemoteOptions {
+            student_id: format!("figure1-trial-{trial}"),
+            deadline: Duration::from_secs(30),
+            early_close: false,
+            ..RemoteOptions::default()
+        };
+        let advisor = match RemoteAdvisor::connect(&addrs, exp.mdp.name(), exp.mdp.fingerprint(), options).await {
+            Ok(a) => a,
+            Err(e) => {
+                outcome = Err(transport(&e));
+                break;
+            }
+        };
+        let (mdp, config) = (Arc::clone(&exp.mdp), exp.mixing.clone());
+        let run = tokio::task::spawn_blocking(move || -> Result<Vec<IterationRecord>, EvalError> {
+            let mut advisor = advisor;
+            let mut run = MixingRun::new(mdp, config, seed).map_err(crate::experiment::ExperimentError::from)?;
+            Ok(run.run_to_end(&mut advisor).map_err(crate::experiment::ExperimentError::from)?.to_vec())
+        })
+        .await;
+        match run {
+            Ok(Ok(c)) => curves.push(c),
+            Ok(Err(e)) => {
+                outcome = Err(e);
+                break;
+            }
+            Err(e) => {
+                outcome = Err(transport(&e));
+                break;
+            }
+        }
+        bar.inc(1);
+    }
+    for tx in stops {
+        let _ = tx.send(());
+    }
+    for (index, s) in servers.into_iter().enumerate() {
+        let r = match s.await {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(e)) => Err(EvalError::Transport(format!("teacher server {index}: {e}"))),
+            Err(e) => Err(EvalError::Transport(format!("teacher server {index}: {e}"))),
+        };
+        if outcome.is_ok() {
+            outcome = r;
+        }
+    }
+    outcome.map(|()| curves)
+}
+
+/// The CSV of every trial of every setting (one header).
+pub fn curves_csv(fig: &Figure1) -> String {
+    let mut out = String::new();
+    for (_, results) in &fig.domains {
+        for r in results {
+            let text = to_csv(&r.experiment, &r.curves);
+            if out.is_empty() {
+                out.push_str(&text);
+            } else {
+                out.push_str(text.split_once('\n').map_or("", |(_, rows)| rows));
+            }
+        }
+    }
+    out
+}
+
+fn write_outputs(o: &Figure1Options, fig: &mut Figure1, iterations: usize, steps: u64) -> Result<(), EvalError> {
+    let f = crate::experiment::csv::field;
+    let path = o.out.join("curves.csv");
+    write_file(&path, &curves_csv(fig))?;
+    fig.files.push(path);
+
+    let mut avg_csv =
+        String::from("domain,setting,method,teachers,iteration,cumulative_steps,mean_average_reward,se,lambda_star,trials\n");
+    let mut reg_csv =
+        String::from("domain,setting,method,teachers,iteration,cumulative_steps,mean_cumulative_regret,se,trials\n");
+    let mut sum_csv = String::from(
+        "domain,setting,method,teachers,final_average_reward,se,lambda_star,gap_to_lambda_star,cumulative_regret,regret_se,trials\n",
+    );
+    let mut md = format!(
+        "| domain | setting | final avg reward (iteration {iterations}) ± s.e. | λ* | gap | cumulative regret at T = {} ± s.e. |\n|---|---|---:|---:|---:|---:|\n",
+        iterations as u64 * steps
+    );
+    let mut avg_panels = Vec::new();
+    let mut reg_panels = Vec::new();
+    for (_, results) in &fig.domains {
+        let first = &results[0].experiment;
+        let lambda = first.lambda_star();
+        let name = first.mdp.name().to_string();
+        let mut avg_panel = Panel {
+            title: name.clone(),
+            x_label: "iteration".into(),
+            y_label: "average reward per step".into(),
+            hlines: vec![("lambda*".into(), lambda)],
+            ..Default::default()
+        };
+        let mut reg_panel = Panel {
+            title: name.clone(),
+            x_label: "steps T".into(),
+            y_label: "cumulative regret".into(),
+            log_log: true,
+            sqrt_guide: true,
+            ..Default::default()
+        };
+        for r in results {
+            let e = &r.experiment;
+            let (m, t) = (e.method.to_string(), e.teachers_label().to_string());
+            let prefix = format!("{},{},{},{}", f(&name), f(&r.label), f(&m), f(&t));
+            let avg = per_iteration(&r.curves, |x| x.average_reward);
+            let reg = per_iteration(&r.curves, |x| x.regret(lambda));
+            for (i, ((ma, sa), (mr, sr))) in avg.iter().zip(&reg).enumerate() {
+                let cs = r.curves[0][i].cumulative_steps;
+                let _ = writeln!(avg_csv, "{prefix},{},{cs},{ma},{sa},{lambda},{}", i + 1, r.curves.len());
+                let _ = writeln!(reg_csv, "{prefix},{},{cs},{mr},{sr},{}", i + 1, r.curves.len());
+            }
+            if let (Some((ma, sa)), Some((mr, sr))) = (avg.last(), reg.last()) {
+                let _ = writeln!(sum_csv, "{prefix},{ma},{sa},{lambda},{},{mr},{sr},{}", ma - lambda, r.curves.len());
+                let _ = writeln!(
+                    md,
+                    "| {name} | {} | {ma:.4} ± {sa:.4} | {lambda:.4} | {:+.4} | {mr:.1} ± {sr:.1} |",
+                    r.label,
+                    ma - lambda
+                );
+            }
+            let mut s = series(&r.label, &r.curves, |x| x.iteration as f64, |x| x.average_reward);
+            s.dashed = e.method == Method::Optimal || e.method == Method::Rlpa;
+            avg_panel.series.push(s);
+            let mut s = series(&r.label, &r.curves, |x| x.cumulative_steps as f64, |x| x.regret(lambda));
+            s.dashed = e.method == Method::Optimal || e.method == Method::Rlpa;
+            reg_panel.series.push(s);
+        }
+        avg_panels.push(avg_panel);
+        reg_panels.push(reg_panel);
+    }
+    let what = format!(
+        "{} trials, {iterations} x {steps} steps, seed {}, {} transport",
+        o.trials, o.seed, o.transport
+    );
+    for (stem, text) in [("average_reward", &avg_csv), ("regret", &reg_csv), ("summary", &sum_csv)] {
+        let path = o.out.join(format!("{stem}.csv"));
+        write_file(&path, text)?;
+        fig.files.push(path);
+    }
+    let path = o.out.join("summary.md");
+    write_file(&path, &md)?;
+    fig.files.push(path);
+    fig.files.extend(plot::render(
+        &o.out.join("average_reward"),
+        &format!("Figure 1: average reward per iteration ({what})"),
+        &avg_panels,
+    )?);
+    fig.files.extend(plot::render(
+        &o.out.join("regret"),
+        &format!("Figure 1: cumulative regret, log-log ({what})"),
+        &reg_panels,
+    )?);
+    fig.summary = md;
+    Ok(())
+}
