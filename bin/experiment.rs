@@ -290,7 +290,13 @@ fn main() -> Result<()> {
         }
         Command::Figure1(args) => {
             let fig = evaluation::figure1::run(&args.options(&Manifest::command_line()))?;
-            println!("{}\nruns took {:.2} s; wrote {} files to {}", fig.summary, fig.run_seconds, fig.files.len(), args.out.display());
+            println!(
+                "{}\nruns took {:.2} s; wrote {} files to {}",
+                fig.summary,
+                fig.run_seconds,
+                fig.files.len(),
+                args.out.display()
+            );
             Ok(())
         }
         Command::Rho(args) => {

@@ -37,8 +37,10 @@ fn optimal_policy_averages_to_lambda_star() {
     a.steps = 2500;
     let exp = Experiment::from_args(&a).unwrap();
     let curves = exp.run_trials().unwrap();
-    let per_trial: Vec<f64> =
-        curves.iter().map(|c| c.last().unwrap().cumulative_reward / c.last().unwrap().cumulative_steps as f64).collect();
+    let per_trial: Vec<f64> = curves
+        .iter()
+        .map(|c| c.last().unwrap().cumulative_reward / c.last().unwrap().cumulative_steps as f64)
+        .collect();
     let (m, se) = mean_and_se(&per_trial);
     let tol = 4.0 * se + exp.solution.span / 10_000.0;
     assert!(se > 0.0);
@@ -229,7 +231,7 @@ fn rho_rows_and_theorem_factor() {
     let rows = rho::run(&o, "test").unwrap();
     assert_eq!(rows.len(), 2);
     // Worst teachers press `b` everywhere: regret = T in every rollout; optimal ones far less.
-    assert_eq!(rows[1].rho.mean_1, 150.0);
+    assert!((rows[1].rho.mean_1 - 150.0).abs() < 1e-6, "{}", rows[1].rho.mean_1);
     assert!(rows[0].rho.rho < rows[1].rho.rho);
     // factor = sum T_i (1 - b_i + rho b_i) / T with b_i = 0.5^i over 3 iterations.
     let b: f64 = (1..=3).map(|i| 0.5f64.powi(i)).sum::<f64>() / 3.0;

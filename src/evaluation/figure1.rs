@@ -25,7 +25,9 @@
 //! lambda*) and `manifest.json`.
 
 use super::manifest::{trial_seeds, Manifest};
-use super::{invalid, paper_args, per_iteration, progress, series, setting_label, write_file, EvalError, SettingResult};
+use super::{
+    invalid, paper_args, per_iteration, progress, series, setting_label, write_file, EvalError, SettingResult,
+};
 use crate::experiment::{csv::to_csv, teachers, Experiment, Method};
 use crate::measures::IterationRecord;
 use crate::mixing::MixingRun;
@@ -421,8 +423,9 @@ fn write_outputs(o: &Figure1Options, fig: &mut Figure1, iterations: usize, steps
     write_file(&path, &curves_csv(fig))?;
     fig.files.push(path);
 
-    let mut avg_csv =
-        String::from("domain,setting,method,teachers,iteration,cumulative_steps,mean_average_reward,se,lambda_star,trials\n");
+    let mut avg_csv = String::from(
+        "domain,setting,method,teachers,iteration,cumulative_steps,mean_average_reward,se,lambda_star,trials\n",
+    );
     let mut reg_csv =
         String::from("domain,setting,method,teachers,iteration,cumulative_steps,mean_cumulative_regret,se,trials\n");
     let mut sum_csv = String::from(
@@ -483,10 +486,7 @@ fn write_outputs(o: &Figure1Options, fig: &mut Figure1, iterations: usize, steps
         avg_panels.push(avg_panel);
         reg_panels.push(reg_panel);
     }
-    let what = format!(
-        "{} trials, {iterations} x {steps} steps, seed {}, {} transport",
-        o.trials, o.seed, o.transport
-    );
+    let what = format!("{} trials, {iterations} x {steps} steps, seed {}, {} transport", o.trials, o.seed, o.transport);
     for (stem, text) in [("average_reward", &avg_csv), ("regret", &reg_csv), ("summary", &sum_csv)] {
         let path = o.out.join(format!("{stem}.csv"));
         write_file(&path, text)?;

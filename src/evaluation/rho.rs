@@ -199,10 +199,8 @@ pub fn run(o: &RhoOptions, command: &str) -> Result<Vec<RhoRow>, EvalError> {
 pub fn grows_with_rho(rows: &[&RhoRow]) -> String {
     let mut v: Vec<&&RhoRow> = rows.iter().collect();
     v.sort_by(|a, b| a.rho.rho.total_cmp(&b.rho.rho));
-    let pts: Vec<String> = v
-        .iter()
-        .map(|r| format!("{} (rho {:.3}, measured {:.1})", r.teachers, r.rho.rho, r.ours_regret.0))
-        .collect();
+    let pts: Vec<String> =
+        v.iter().map(|r| format!("{} (rho {:.3}, measured {:.1})", r.teachers, r.rho.rho, r.ours_regret.0)).collect();
     let monotone = v.windows(2).all(|w| w[0].ours_regret.0 <= w[1].ours_regret.0);
     format!("{} in order of rho: {}", if monotone { "yes" } else { "no" }, pts.join(" < "))
 }

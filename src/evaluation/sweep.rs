@@ -18,7 +18,7 @@
 
 use super::manifest::Manifest;
 use super::{invalid, progress, write_file, EvalError};
-use crate::experiment::{csv::COLUMNS, csv::field, csv::to_csv, Experiment, RunArgs};
+use crate::experiment::{csv::field, csv::to_csv, csv::COLUMNS, Experiment, RunArgs};
 use serde_json::json;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -234,9 +234,9 @@ pub fn merge_texts(files: &[(String, String)]) -> Result<String, EvalError> {
                 continue;
             }
             let p = line.split(',').next().unwrap_or("");
-            let point: usize = p.parse().map_err(|_| {
-                bad(name, format!("line {}: the first field {p:?} is not a grid point number", li + 2))
-            })?;
+            let point: usize = p
+                .parse()
+                .map_err(|_| bad(name, format!("line {}: the first field {p:?} is not a grid point number", li + 2)))?;
             let e = rows.entry(point).or_insert((fi, Vec::new()));
             if e.0 != fi {
                 return Err(bad(name, format!("line {}: grid point {point} is also in {}", li + 2, files[e.0].0)));

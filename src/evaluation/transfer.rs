@@ -180,7 +180,10 @@ pub fn map_policy(
 }
 
 fn estimate(xs: &[f64], delta: f64, r_max: f64) -> Estimate {
-    Estimate { mean: xs.iter().sum::<f64>() / xs.len().max(1) as f64, eps: bernstein_radius(empirical_sd(xs), xs.len(), delta, r_max) }
+    Estimate {
+        mean: xs.iter().sum::<f64>() / xs.len().max(1) as f64,
+        eps: bernstein_radius(empirical_sd(xs), xs.len(), delta, r_max),
+    }
 }
 
 fn max_abs_reward(m: &crate::mdp::Mdp) -> f64 {
@@ -206,7 +209,8 @@ pub fn run(o: &TransferOptions, command: &str) -> Result<TransferReport, EvalErr
     };
     let src = mk(&o.source, "optimal", "optimal:1").map_err(|e| invalid("source", e.to_string()))?;
     let tgt = mk(&o.target, "regal", "optimal:1").map_err(|e| invalid("target", e.to_string()))?;
-    let kind: PolicyKind = o.policy.parse().map_err(|e: crate::policies::PolicyError| invalid("policy", e.to_string()))?;
+    let kind: PolicyKind =
+        o.policy.parse().map_err(|e: crate::policies::PolicyError| invalid("policy", e.to_string()))?;
     let pi_s = Policy::build(&kind, &src.mdp, &src.solution).map_err(|e| invalid("policy", e.to_string()))?;
     let (mapped, n_mapped, n_default) = map_policy(&src.mdp, &pi_s.actions, &tgt.mdp, o.default_action);
     let on_target = Policy { kind: format!("{} of {} mapped by label", pi_s.kind, src.mdp.name()), actions: mapped };
@@ -292,9 +296,12 @@ pub fn run(o: &TransferOptions, command: &str) -> Result<TransferReport, EvalErr
         x_label: "iteration".into(),
         y_label: "average reward per step".into(),
         series: vec![
-            series(&format!("ours, {} x source {}", o.teachers, pi_s.kind), &ours_curves, |r| r.iteration as f64, |r| {
-                r.average_reward
-            }),
+            series(
+                &format!("ours, {} x source {}", o.teachers, pi_s.kind),
+                &ours_curves,
+                |r| r.iteration as f64,
+                |r| r.average_reward,
+            ),
             series("REGAL.C", &regal_curves, |r| r.iteration as f64, |r| r.average_reward),
         ],
         hlines: vec![("target lambda*".into(), lt), ("source policy's gain on target".into(), gain_t.start)],
