@@ -137,7 +137,7 @@ fn bounds(panel: &Panel) -> (f64, f64, f64, f64) {
 /// A short tick label: integers without decimals, large and small magnitudes in e-notation.
 fn tick(v: f64) -> String {
     let a = v.abs();
-    if a == 0.0 {
+    if a < 1e-12 {
         "0".into()
     } else if !(1e-3..1e5).contains(&a) {
         format!("{v:.0e}")
