@@ -6,7 +6,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, CommandFactory, Parser, Subcommand};
 use policy_advice::experiment::RunArgs;
 use policy_advice::service::client::ClientTls;
-use policy_advice::student::remote::RemoteOptions;
+use policy_advice::student::remote::{Discovery, RemoteOptions};
 use policy_advice::student::{self, StudentConfig};
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -54,6 +54,21 @@ struct RunCommand {
     /// A file with one teacher address per line (`#` starts a comment).
     #[arg(long, value_name = "FILE")]
     teachers_file: Option<PathBuf>,
+    /// Find the teachers by resolving a name to many addresses, e.g. a Kubernetes headless
+    /// Service `teacher.advice.svc:50051` (also http://NAME:PORT or https://NAME:PORT; https is
+    /// the default with --tls-ca). Re-resolved every --dns-interval-ms: new teachers are
+    /// fingerprint-checked and then vote, vanished ones stop voting.
+    #[arg(long, value_name = "NAME:PORT", env = "STUDENT_TEACHERS_DNS")]
+    teachers_dns: Option<String>,
+    /// Milliseconds between re-resolutions of --teachers-dns (at least 10).
+    #[arg(long, default_value_t = 5000, value_name = "MS")]
+    dns_interval_ms: u64,
+    /// How long to wait at start-up for --teachers-dns to resolve to at least one teacher.
+    #[arg(long, default_value_t = 60_000, value_name = "MS")]
+    dns_wait_ms: u64,
+    /// Most teachers --teachers-dns may add over a run (every address ever seen keeps a slot).
+    #[arg(long, default_value_t = 256, value_name = "N")]
+    max_teachers: usize,
     /// ours (the mixing loop) or reuse:<psi> (probabilistic policy reuse).
     #[arg(long, default_value = "ours")]
     method: String,
@@ -147,8 +162,10 @@ impl RunCommand {
                 }
             }
         }
-        if all.is_empty() {
-            bail!("no teachers: give --teacher <URL> (repeatable) or --teachers-file <FILE>");
+        if all.is_empty() && self.teachers_dns.is_none() {
+            bail!(
+                "no teachers: give --teacher <URL> (repeatable), --teachers-file <FILE> or --teachers-dns <NAME:PORT>"
+            );
         }
         Ok(all)
     }
@@ -188,6 +205,22 @@ impl RunCommand {
         } else {
             None
         };
+        let discovery = match &self.teachers_dns {
+            Some(spec) => {
+                let mut d = Discovery::parse(spec, tls.is_some())?;
+                if self.dns_interval_ms < 10 {
+                    bail!("--dns-interval-ms {}: at least 10", self.dns_interval_ms);
+                }
+                if self.max_teachers == 0 {
+                    bail!("--max-teachers: at least 1");
+                }
+                d.interval = Duration::from_millis(self.dns_interval_ms);
+                d.startup_wait = Duration::from_millis(self.dns_wait_ms);
+                d.max_teachers = self.max_teachers;
+                Some(d)
+            }
+            None => None,
+        };
         Ok(StudentConfig {
             learner,
             teachers: self.teachers()?,
@@ -198,6 +231,7 @@ impl RunCommand {
                 deadline: Duration::from_millis(self.deadline_ms),
                 retries: self.retries,
                 early_close: !self.no_early_close,
+                discovery,
                 ..RemoteOptions::default()
             },
             out: self.out.clone(),

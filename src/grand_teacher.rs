@@ -18,7 +18,9 @@
 //!   the steps it took (Theorem 1: O(|S| log(|S|/delta))).
 //!
 //! Per-teacher counters record votes cast, budget units spent (charged replies), `Exhausted` and
-//! `Unavailable` replies, and answers that named an action not available in the state.
+//! `Unavailable` replies, and answers that named an action not available in the state. Teachers
+//! are indexed by position; an advisor may grow (a discovered teacher gets the next index) and
+//! the counters grow with it, but an index always means the same teacher.
 
 use crate::advisor::{Advisor, Reply};
 use crate::mdp::Mdp;
@@ -245,6 +247,11 @@ impl GrandTeacher {
     fn query(&mut self, mdp: &Mdp, state: usize, advisor: &mut dyn Advisor) {
         let replies = advisor.ask_all(state);
         self.rounds += 1;
+        // An advisor that discovers teachers while it runs appends slots (never removes one):
+        // give the new teachers counters so that they can vote.
+        if replies.len() > self.counters.len() {
+            self.counters.resize(replies.len(), TeacherCounters::default());
+        }
         let mut votes = Vec::with_capacity(self.counters.len());
         let mut retry = false;
         for (i, c) in self.counters.iter_mut().enumerate() {

@@ -74,7 +74,7 @@ pub enum MixingError {
         /// Fingerprint of the task given.
         task: String,
     },
-    /// The advisor's number of teachers changed.
+    /// The advisor has fewer teachers than the run has counted (teachers may only be added).
     #[error("the advisor has {got} teachers, the run was started with {want}")]
     Teachers {
         /// Teachers the run knows.
@@ -413,7 +413,8 @@ impl MixingRun {
             st.grand = Some(g);
         }
         let grand = st.grand.as_mut().expect("just set");
-        if grand.counters().len() != n_teachers {
+        // Teachers may be added (discovery appends slots), never removed: an index is a teacher.
+        if n_teachers < grand.counters().len() {
             return Err(MixingError::Teachers { want: grand.counters().len(), got: n_teachers });
         }
         let i = st.completed + 1;
@@ -456,7 +457,7 @@ impl MixingRun {
         st.cumulative_steps = rec.cumulative_steps;
         st.cumulative_reward = rec.cumulative_reward;
         rec.query_rounds = grand.rounds() - rounds_before;
-        rec.advice_queries = rec.query_rounds * n_teachers as u64;
+        rec.advice_queries = rec.query_rounds * advisor.n_teachers() as u64;
         rec.budget_spent = grand.budget_spent();
         rec.votes = grand.votes();
         rec.advised_states = grand.advised_states();

@@ -68,7 +68,8 @@ pub struct StudentConfig {
     /// The learning settings (domain, beta, iterations, steps, REGAL.C...), as for
     /// `experiment run` with one trial; `teachers` is ignored (the teachers are remote).
     pub learner: RunArgs,
-    /// Teacher addresses (`http://host:port` or `https://host:port`).
+    /// Teacher addresses (`http://host:port` or `https://host:port`); may be empty when
+    /// [`RemoteOptions::discovery`] finds them.
     pub teachers: Vec<String>,
     /// How to talk to them.
     pub remote: RemoteOptions,
@@ -170,6 +171,10 @@ struct Checkpoint {
     key: String,
     /// The run's own JSON, kept verbatim (its RNG state holds 128-bit integers).
     run: Box<serde_json::value::RawValue>,
+    /// The teacher of each slot (address), so that a resumed run with discovery gives every
+    /// discovered teacher its old slot back.
+    #[serde(default)]
+    teachers: Vec<String>,
 }
 
 /// A label for the teacher group from what the teachers said about themselves:
@@ -238,6 +243,7 @@ where
     let checkpoint_path = out.join("checkpoint.json");
     let key = run_key(&args);
     let mdp = Arc::clone(&exp.mdp);
+    let mut known_teachers = Vec::new();
     let mut run = if checkpoint_path.exists() {
         if !config.resume {
             return Err(StudentError::Exists(out.display().to_string()));
@@ -257,14 +263,17 @@ where
             });
         }
         let run = MixingRun::from_json(Arc::clone(&mdp), cp.run.get())?;
+        known_teachers = cp.teachers;
         tracing::info!(iterations_done = run.iterations_done(), "resuming from checkpoint");
         run
     } else {
         MixingRun::new(Arc::clone(&mdp), exp.mixing.clone(), seeding::trial_seed(args.seed, 0))?
     };
 
+    // Slots the checkpoint knows beyond the listed teachers were discovered: give them back.
+    let known: Vec<String> = known_teachers.into_iter().filter(|a| !config.teachers.contains(a)).collect();
     let advisor =
-        RemoteAdvisor::connect(&config.teachers, mdp.name(), mdp.fingerprint(), config.remote.clone()).await?;
+        RemoteAdvisor::discover(&config.teachers, &known, mdp.name(), mdp.fingerprint(), config.remote.clone()).await?;
     exp.teachers = group_label(&advisor.status());
     tracing::info!(teachers = %exp.teachers, alive = advisor.alive(), "connected to teachers");
 
@@ -305,11 +314,17 @@ where
         bar.set_position(run.records().last().map_or(0, |r| r.cumulative_steps));
         let mut csv = write_curve(&exp, &run, &out)?;
         while !run.is_done() {
+            // With discovery: pick up teachers that appeared or vanished since the last iteration.
+            let change = advisor.refresh();
+            if !change.is_empty() {
+                tracing::info!(added = ?change.added, dropped = ?change.dropped, returned = ?change.returned, "teachers changed");
+            }
             let record = run.run_iteration(&mut advisor as &mut dyn Advisor)?;
             let cp = Checkpoint {
                 version: CHECKPOINT_VERSION,
                 key: key.clone(),
                 run: serde_json::value::RawValue::from_string(run.to_json()).expect("the run state is JSON"),
+                teachers: advisor.labels(),
             };
             write_atomic(&checkpoint_path, &serde_json::to_string(&cp).expect("checkpoints serialise"))?;
             csv = write_curve(&exp, &run, &out)?;

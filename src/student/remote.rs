@@ -10,6 +10,25 @@
 //! transport keeps failing is skipped for a cool-down period (doubling up to [`MAX_COOLDOWN`])
 //! so that dead teachers do not cost every round its whole deadline; it is probed again after.
 //! A teacher that is down, slow or out of budget simply does not vote.
+//!
+//! # Discovery
+//! With [`RemoteOptions::discovery`] the teachers are the addresses a name resolves to (a
+//! Kubernetes headless Service, `teacher.advice.svc:50051`, answers with one A record per ready
+//! pod). The name is resolved at start-up (waiting up to [`Discovery::startup_wait`] for a first
+//! non-empty answer), then again every [`Discovery::interval`] by a background task, and once more
+//! whenever the learning loop calls [`RemoteAdvisor::refresh`] (the student daemon does at every
+//! iteration boundary). A new answer is applied at the next round boundary by
+//! [`RemoteAdvisor::reconcile`]:
+//! * every address ever seen keeps a **stable slot** (its position in [`Advisor::ask_all`]'s
+//!   replies), so the grand teacher's per-teacher counters keep meaning the same teacher;
+//! * an address that left the answer keeps its slot but is no longer asked: it replies
+//!   `Unavailable` and stops voting ([`TeacherStatus::present`] is false);
+//! * a new address gets a new slot at the end and is fingerprint-checked (`Describe`) before its
+//!   first vote; one serving another task is refused for good and never votes;
+//! * an address that comes back is checked again (a new pod may reuse an old pod's address).
+//!
+//! A failed lookup keeps the current set (a resolver hiccup must not drop every teacher); a
+//! successful empty answer drops them all. At most [`Discovery::max_teachers`] slots are made.
 
 use crate::advisor::{Advisor, Reply};
 use crate::proto::v1::{AdviseRequest, DescribeRequest};
@@ -17,8 +36,13 @@ use crate::service::client::{connect, teacher_client, Client, ClientError, Clien
 use futures_util::stream::{FuturesUnordered, StreamExt};
 use serde::Serialize;
 use std::collections::HashMap;
+use std::future::Future;
+use std::net::SocketAddr;
+use std::pin::Pin;
+use std::sync::Arc;
 use std::time::Duration;
 use tokio::runtime::Handle;
+use tokio::sync::watch;
 use tokio::time::Instant;
 use tonic::Code;
 
@@ -42,6 +66,8 @@ pub struct RemoteOptions {
     pub backoff: Duration,
     /// Close a round as soon as its majority is certain.
     pub early_close: bool,
+    /// Find the teachers by resolving a name instead of (or besides) a fixed list.
+    pub discovery: Option<Discovery>,
 }
 
 impl Default for RemoteOptions {
@@ -54,7 +80,114 @@ impl Default for RemoteOptions {
             retries: 3,
             backoff: Duration::from_millis(20),
             early_close: true,
+            discovery: None,
         }
+    }
+}
+
+/// A future returned by [`Resolve::resolve`].
+pub type ResolveFuture<'a> = Pin<Box<dyn Future<Output = std::io::Result<Vec<SocketAddr>>> + Send + 'a>>;
+
+/// Turns a `host:port` name into socket addresses. [`SystemResolver`] asks the system
+/// (`tokio::net::lookup_host`: `/etc/hosts`, DNS); tests substitute an answer they control.
+pub trait Resolve: Send + Sync + 'static {
+    /// The addresses `target` (`host:port`) resolves to now.
+    fn resolve<'a>(&'a self, target: &'a str) -> ResolveFuture<'a>;
+}
+
+/// The system resolver (`getaddrinfo` through `tokio::net::lookup_host`).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct SystemResolver;
+
+impl Resolve for SystemResolver {
+    fn resolve<'a>(&'a self, target: &'a str) -> ResolveFuture<'a> {
+        Box::pin(async move { Ok(tokio::net::lookup_host(target).await?.collect()) })
+    }
+}
+
+/// Where and how often to look for teachers (see the module docs).
+#[derive(Clone)]
+pub struct Discovery {
+    /// The name to resolve, `host:port` (for example `teacher.advice.svc:50051`).
+    pub target: String,
+    /// `http` or `https`: the scheme of the teacher URLs made from the answer.
+    pub scheme: String,
+    /// Time between background re-resolutions.
+    pub interval: Duration,
+    /// How long to wait at start-up for the name to resolve to at least one address.
+    pub startup_wait: Duration,
+    /// Most teacher slots ever made (addresses beyond it are ignored, with a warning).
+    pub max_teachers: usize,
+    /// The resolver.
+    pub resolver: Arc<dyn Resolve>,
+}
+
+impl std::fmt::Debug for Discovery {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Discovery")
+            .field("target", &self.target)
+            .field("scheme", &self.scheme)
+            .field("interval", &self.interval)
+            .field("startup_wait", &self.startup_wait)
+            .field("max_teachers", &self.max_teachers)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Shortest background re-resolution interval accepted.
+pub const MIN_DNS_INTERVAL: Duration = Duration::from_millis(10);
+
+impl Discovery {
+    /// Parse `host:port`, `http://host:port` or `https://host:port` (IPv6 literals in brackets).
+    /// Without a scheme, `https` is used when `tls` is true. Defaults: re-resolve every 5 s, wait
+    /// up to 60 s at start-up, at most 256 slots, the system resolver.
+    pub fn parse(spec: &str, tls: bool) -> Result<Discovery, RemoteError> {
+        let bad = |message: &str| RemoteError::Discovery { target: spec.to_string(), message: message.to_string() };
+        let (scheme, rest) = match spec.split_once("://") {
+            Some(("http", r)) => ("http", r),
+            Some(("https", r)) => ("https", r),
+            Some((other, _)) => return Err(bad(&format!("unknown scheme {other:?}: expected http or https"))),
+            None => (if tls { "https" } else { "http" }, spec),
+        };
+        let rest = rest.trim_end_matches('/');
+        let Some((host, port)) = rest.rsplit_once(':') else {
+            return Err(bad("expected host:port, for example teacher.advice.svc:50051"));
+        };
+        let host_ok = !host.is_empty()
+            && (host.starts_with('[') && host.ends_with(']') || !host.contains(':') && !host.contains('/'));
+        if !host_ok {
+            return Err(bad("expected host:port, for example teacher.advice.svc:50051"));
+        }
+        match port.parse::<u16>() {
+            Ok(p) if p > 0 => {}
+            _ => return Err(bad(&format!("port {port:?} is not a number in 1..65535"))),
+        }
+        Ok(Discovery {
+            target: rest.to_string(),
+            scheme: scheme.to_string(),
+            interval: Duration::from_secs(5),
+            startup_wait: Duration::from_secs(60),
+            max_teachers: 256,
+            resolver: Arc::new(SystemResolver),
+        })
+    }
+
+    /// The host part of the target (without brackets), the server name for TLS.
+    pub fn host(&self) -> &str {
+        let host = self.target.rsplit_once(':').map_or(self.target.as_str(), |(h, _)| h);
+        host.trim_start_matches('[').trim_end_matches(']')
+    }
+
+    /// The teacher URL for one resolved address.
+    pub fn url(&self, addr: &SocketAddr) -> String {
+        format!("{}://{addr}", self.scheme)
+    }
+
+    async fn lookup(&self) -> Result<Vec<SocketAddr>, String> {
+        let mut addrs = self.resolver.resolve(&self.target).await.map_err(|e| e.to_string())?;
+        let mut seen = std::collections::HashSet::new();
+        addrs.retain(|a| seen.insert(*a));
+        Ok(addrs)
     }
 }
 
@@ -89,6 +222,14 @@ pub enum RemoteError {
     /// No teacher addresses were given.
     #[error("no teachers given")]
     NoTeachers,
+    /// The discovery name is malformed or did not resolve.
+    #[error("teachers name {target:?}: {message}")]
+    Discovery {
+        /// The name as given.
+        target: String,
+        /// What went wrong.
+        message: String,
+    },
 }
 
 /// What the student knows about one teacher, for the status endpoint and the summary.
@@ -104,6 +245,10 @@ pub struct TeacherStatus {
     pub alive: bool,
     /// Whether it refused the student for good (fingerprint, credentials).
     pub refused: bool,
+    /// Whether it is in the current discovery answer (always true for a listed teacher).
+    pub present: bool,
+    /// Whether it was found by discovery rather than listed.
+    pub discovered: bool,
     /// Actions received.
     pub answers: u64,
     /// RESOURCE_EXHAUSTED replies.
@@ -116,6 +261,8 @@ pub struct TeacherStatus {
     pub cancelled: u64,
     /// Rounds skipped while the teacher was cooling down after failures.
     pub skipped: u64,
+    /// Rounds in which the teacher was not asked because it had left the discovery answer.
+    pub absent: u64,
     /// Last error seen, if any.
     pub last_error: Option<String>,
 }
@@ -140,6 +287,46 @@ enum Outcome {
     Failed(String),
 }
 
+impl Teacher {
+    fn new(addr: String, discovered: bool, present: bool) -> Teacher {
+        Teacher {
+            client: None,
+            status: TeacherStatus { addr, present, discovered, ..Default::default() },
+            consecutive_failures: 0,
+            down_until: None,
+        }
+    }
+}
+
+/// The live side of discovery: the background resolver's latest answer.
+struct Discovered {
+    spec: Discovery,
+    /// Shared with the background task, so that a [`RemoteAdvisor::refresh`] answer is the
+    /// latest one too.
+    publish: Arc<watch::Sender<Vec<SocketAddr>>>,
+    answers: watch::Receiver<Vec<SocketAddr>>,
+    task: tokio::task::JoinHandle<()>,
+    warned_full: bool,
+}
+
+/// What one [`RemoteAdvisor::reconcile`] changed (slot indices).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Reconciled {
+    /// New slots, for addresses never seen before.
+    pub added: Vec<usize>,
+    /// Slots whose address left the answer.
+    pub dropped: Vec<usize>,
+    /// Slots whose address came back (checked again before voting).
+    pub returned: Vec<usize>,
+}
+
+impl Reconciled {
+    /// Whether nothing changed.
+    pub fn is_empty(&self) -> bool {
+        self.added.is_empty() && self.dropped.is_empty() && self.returned.is_empty()
+    }
+}
+
 /// An [`Advisor`] over live gRPC teachers. `ask_all` blocks on the runtime, so call it from a
 /// blocking thread (`spawn_blocking` or a plain thread), never from inside an async task.
 pub struct RemoteAdvisor {
@@ -148,43 +335,98 @@ pub struct RemoteAdvisor {
     fingerprint: String,
     task: String,
     teachers: Vec<Teacher>,
+    discovery: Option<Discovered>,
+}
+
+impl Drop for RemoteAdvisor {
+    fn drop(&mut self) {
+        if let Some(d) = &self.discovery {
+            d.task.abort();
+        }
+    }
 }
 
 impl RemoteAdvisor {
     /// Connect to every teacher and check its fingerprint against `fingerprint` (of `task`).
     /// Teachers that cannot be reached are kept (they vote once they answer); a teacher that
-    /// serves another task, or refuses the student, is an error.
+    /// serves another task, or refuses the student, is an error. With
+    /// [`RemoteOptions::discovery`] set, the teachers found by resolving its name are added
+    /// after `addrs` (which may then be empty); see [`RemoteAdvisor::discover`].
     pub async fn connect(
         addrs: &[String],
         task: &str,
         fingerprint: &str,
         options: RemoteOptions,
     ) -> Result<RemoteAdvisor, RemoteError> {
-        if addrs.is_empty() {
+        RemoteAdvisor::discover(addrs, &[], task, fingerprint, options).await
+    }
+
+    /// Like [`RemoteAdvisor::connect`], with discovery: `known` are discovered addresses of an
+    /// earlier run of the same student (its checkpoint), given back their old slots, in order,
+    /// after the listed `addrs`, so that a resumed run's per-teacher counters still line up. They
+    /// are asked only once the name resolves to them again.
+    pub async fn discover(
+        addrs: &[String],
+        known: &[String],
+        task: &str,
+        fingerprint: &str,
+        mut options: RemoteOptions,
+    ) -> Result<RemoteAdvisor, RemoteError> {
+        let discovery = options.discovery.take();
+        if addrs.is_empty() && discovery.is_none() {
             return Err(RemoteError::NoTeachers);
         }
         crate::service::client::BearerToken::new(options.token.as_deref())?;
+        if let (Some(d), Some(tls)) = (&discovery, &mut options.tls) {
+            // Certificates name the service, not each resolved address.
+            if tls.domain.is_none() {
+                tls.domain = Some(d.host().to_string());
+            }
+        }
         let mut advisor = RemoteAdvisor {
             runtime: Handle::current(),
             options,
             fingerprint: fingerprint.to_string(),
             task: task.to_string(),
-            teachers: addrs
-                .iter()
-                .map(|a| Teacher {
-                    client: None,
-                    status: TeacherStatus { addr: a.clone(), ..Default::default() },
-                    consecutive_failures: 0,
-                    down_until: None,
-                })
-                .collect(),
+            teachers: addrs.iter().map(|a| Teacher::new(a.clone(), false, true)).collect(),
+            discovery: None,
         };
-        let checks: Vec<_> = (0..addrs.len()).map(|i| advisor.describe(i)).collect();
+        if let Some(spec) = discovery {
+            if spec.interval < MIN_DNS_INTERVAL {
+                return Err(RemoteError::Discovery {
+                    target: spec.target,
+                    message: format!("re-resolution interval {:?} is below {MIN_DNS_INTERVAL:?}", spec.interval),
+                });
+            }
+            let first = first_answer(&spec).await?;
+            for a in known {
+                if !advisor.teachers.iter().any(|t| &t.status.addr == a) {
+                    advisor.teachers.push(Teacher::new(a.clone(), true, false));
+                }
+            }
+            let (tx, rx) = watch::channel(first.clone());
+            let publish = Arc::new(tx);
+            let task = tokio::spawn(resolve_forever(spec.clone(), Arc::clone(&publish)));
+            advisor.discovery = Some(Discovered { spec, publish, answers: rx, task, warned_full: false });
+            let change = advisor.reconcile(&first);
+            tracing::info!(slots = advisor.teachers.len(), added = change.added.len(), "teachers discovered");
+        }
+        advisor.verify_all().await?;
+        Ok(advisor)
+    }
+
+    /// Describe every present, unverified teacher at once; a fingerprint mismatch or a refusal
+    /// is an error, a teacher that is down is kept (it is checked when it first answers).
+    async fn verify_all(&mut self) -> Result<(), RemoteError> {
+        let todo: Vec<usize> = (0..self.teachers.len())
+            .filter(|&i| self.teachers[i].status.present && !self.teachers[i].status.verified)
+            .collect();
+        let checks: Vec<_> = todo.iter().map(|&i| self.describe(i)).collect();
         let results = futures_util::future::join_all(checks).await;
-        for (i, r) in results.into_iter().enumerate() {
+        for (&i, r) in todo.iter().zip(results) {
+            let t = &mut self.teachers[i];
             match r {
                 Ok((client, policy)) => {
-                    let t = &mut advisor.teachers[i];
                     t.client = Some(client);
                     t.status.policy = Some(policy);
                     t.status.verified = true;
@@ -192,13 +434,97 @@ impl RemoteAdvisor {
                 }
                 Err(DescribeFailure::Fatal(e)) => return Err(e),
                 Err(DescribeFailure::Down(message)) => {
-                    tracing::warn!(teacher = %addrs[i], %message, "teacher not reachable at start-up; it votes once it answers");
-                    let t = &mut advisor.teachers[i];
+                    tracing::warn!(teacher = %t.status.addr, %message, "teacher not reachable at start-up; it votes once it answers");
                     t.status.last_error = Some(message);
                 }
             }
         }
-        Ok(advisor)
+        Ok(())
+    }
+
+    /// Apply a discovery answer (see the module docs): addresses never seen get new slots at the
+    /// end, discovered slots whose address is missing stop being asked, returning ones are
+    /// checked again. Listed (non-discovered) teachers are never touched. Call it between rounds.
+    pub fn reconcile(&mut self, addrs: &[SocketAddr]) -> Reconciled {
+        let Some(d) = &mut self.discovery else { return Reconciled::default() };
+        let urls: Vec<String> = addrs.iter().map(|a| d.spec.url(a)).collect();
+        let mut change = Reconciled::default();
+        for (i, t) in self.teachers.iter_mut().enumerate() {
+            if !t.status.discovered {
+                continue;
+            }
+            let listed = urls.contains(&t.status.addr);
+            if t.status.present && !listed {
+                tracing::info!(teacher = %t.status.addr, slot = i, "teacher left the discovery answer; it no longer votes");
+                t.status.present = false;
+                t.status.alive = false;
+                t.status.last_error = Some(format!("no longer in the answer for {}", d.spec.target));
+                t.client = None;
+                change.dropped.push(i);
+            } else if !t.status.present && listed {
+                tracing::info!(teacher = %t.status.addr, slot = i, "teacher is back in the discovery answer; checking it again");
+                t.status.present = true;
+                t.status.verified = false;
+                t.status.refused = false;
+                t.client = None;
+                t.consecutive_failures = 0;
+                t.down_until = None;
+                change.returned.push(i);
+            }
+        }
+        for url in urls {
+            if self.teachers.iter().any(|t| t.status.addr == url) {
+                continue;
+            }
+            if self.teachers.len() >= d.spec.max_teachers {
+                if !d.warned_full {
+                    tracing::warn!(max = d.spec.max_teachers, teacher = %url, "too many teacher slots; new addresses are ignored");
+                    d.warned_full = true;
+                }
+                continue;
+            }
+            tracing::info!(teacher = %url, slot = self.teachers.len(), "new teacher discovered; it is checked before it votes");
+            change.added.push(self.teachers.len());
+            self.teachers.push(Teacher::new(url, true, true));
+        }
+        change
+    }
+
+    /// Apply the background resolver's latest answer, if it changed since the last one applied.
+    fn poll_discovery(&mut self) -> Reconciled {
+        let answer = match &mut self.discovery {
+            Some(d) if d.answers.has_changed().unwrap_or(false) => d.answers.borrow_and_update().clone(),
+            _ => return Reconciled::default(),
+        };
+        self.reconcile(&answer)
+    }
+
+    /// Resolve the discovery name now and apply the answer (blocking: call it from the learning
+    /// loop's thread, between rounds). A failed lookup changes nothing. Without discovery this
+    /// does nothing.
+    pub fn refresh(&mut self) -> Reconciled {
+        let Some(d) = &self.discovery else { return Reconciled::default() };
+        let spec = d.spec.clone();
+        let timeout = self.options.deadline.max(Duration::from_secs(1));
+        let runtime = self.runtime.clone();
+        let answer = runtime.block_on(async { tokio::time::timeout(timeout, spec.lookup()).await });
+        match answer {
+            Ok(Ok(addrs)) => {
+                if let Some(d) = &mut self.discovery {
+                    d.publish.send_replace(addrs.clone());
+                    d.answers.borrow_and_update();
+                }
+                self.reconcile(&addrs)
+            }
+            Ok(Err(message)) => {
+                tracing::warn!(target_name = %spec.target, %message, "teachers name did not resolve; keeping the current teachers");
+                Reconciled::default()
+            }
+            Err(_) => {
+                tracing::warn!(target_name = %spec.target, "teachers name lookup timed out; keeping the current teachers");
+                Reconciled::default()
+            }
+        }
     }
 
     /// Connect to teacher `i` and check its fingerprint.
@@ -258,9 +584,15 @@ impl RemoteAdvisor {
         self.teachers.iter().map(|t| t.status.clone()).collect()
     }
 
-    /// Teachers whose last contact succeeded.
+    /// Teachers whose last contact succeeded (and that are in the discovery answer).
     pub fn alive(&self) -> usize {
-        self.teachers.iter().filter(|t| t.status.alive).count()
+        self.teachers.iter().filter(|t| t.status.alive && t.status.present).count()
+    }
+
+    /// One round (one state asked of every teacher), as the grand teacher runs it: for
+    /// measurements, the same as [`Advisor::ask_all`] from async code.
+    pub async fn ask_round(&mut self, state: usize) -> Vec<Reply> {
+        self.round(state).await
     }
 
     /// Query one teacher for `state`, retrying UNAVAILABLE with backoff (the round's deadline
@@ -315,13 +647,17 @@ impl RemoteAdvisor {
     }
 
     async fn round(&mut self, state: usize) -> Vec<Reply> {
+        self.poll_discovery();
         let now = Instant::now();
         let n = self.teachers.len();
         let mut replies: Vec<Option<Reply>> = vec![None; n];
         let mut pending = FuturesUnordered::new();
         for i in 0..n {
             let t = &mut self.teachers[i];
-            if t.status.refused {
+            if !t.status.present {
+                t.status.absent += 1;
+                replies[i] = Some(Reply::Unavailable("not in the discovery answer".into()));
+            } else if t.status.refused {
                 replies[i] = Some(Reply::Unavailable("refused the student".into()));
             } else if t.down_until.is_some_and(|until| until > now) {
                 t.status.skipped += 1;
@@ -411,6 +747,51 @@ enum DescribeFailure {
     Down(String),
 }
 
+/// Resolve `spec` until it names at least one address, or fail after `startup_wait`.
+async fn first_answer(spec: &Discovery) -> Result<Vec<SocketAddr>, RemoteError> {
+    let start = Instant::now();
+    let retry = spec.interval.clamp(MIN_DNS_INTERVAL, Duration::from_secs(1));
+    loop {
+        let last = match spec.lookup().await {
+            Ok(addrs) if !addrs.is_empty() => return Ok(addrs),
+            Ok(_) => "it resolves to no address".to_string(),
+            Err(e) => e,
+        };
+        if start.elapsed() >= spec.startup_wait {
+            return Err(RemoteError::Discovery {
+                target: spec.target.clone(),
+                message: format!("no teacher address after waiting {:?}: {last}", spec.startup_wait),
+            });
+        }
+        tracing::info!(target_name = %spec.target, reason = %last, "waiting for teachers to appear");
+        tokio::time::sleep(retry).await;
+    }
+}
+
+/// The background resolver: publish every successful answer; keep the last one on failure.
+async fn resolve_forever(spec: Discovery, tx: Arc<watch::Sender<Vec<SocketAddr>>>) {
+    let mut ticks = tokio::time::interval(spec.interval);
+    ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    ticks.tick().await;
+    loop {
+        ticks.tick().await;
+        match spec.lookup().await {
+            Ok(addrs) => {
+                tx.send_if_modified(|current| {
+                    let changed = *current != addrs;
+                    if changed {
+                        *current = addrs;
+                    }
+                    changed
+                });
+            }
+            Err(message) => {
+                tracing::warn!(target_name = %spec.target, %message, "teachers name did not resolve; keeping the current teachers")
+            }
+        }
+    }
+}
+
 /// Whether the leading action wins whatever the `outstanding` replies say (strictly, so no
 /// tie rule can change the result).
 fn decided(votes: &HashMap<usize, usize>, outstanding: usize) -> bool {
@@ -438,8 +819,35 @@ impl Advisor for RemoteAdvisor {
 
 #[cfg(test)]
 mod tests {
-    use super::decided;
+    use super::{decided, Discovery};
     use std::collections::HashMap;
+
+    #[test]
+    fn discovery_names() {
+        let d = Discovery::parse("teacher.advice.svc:50051", false).unwrap();
+        assert_eq!(
+            (d.scheme.as_str(), d.target.as_str(), d.host()),
+            ("http", "teacher.advice.svc:50051", "teacher.advice.svc")
+        );
+        assert_eq!(d.url(&"10.0.0.7:50051".parse().unwrap()), "http://10.0.0.7:50051");
+        assert_eq!(d.url(&"[fd00::7]:50051".parse().unwrap()), "http://[fd00::7]:50051");
+        let d = Discovery::parse("teacher:1", true).unwrap();
+        assert_eq!(d.scheme, "https");
+        let d = Discovery::parse("http://[::1]:7/", true).unwrap();
+        assert_eq!((d.scheme.as_str(), d.target.as_str(), d.host()), ("http", "[::1]:7", "::1"));
+        for (spec, needle) in [
+            ("teacher.advice.svc", "expected host:port"),
+            (":50051", "expected host:port"),
+            ("teacher:http", "port \"http\""),
+            ("teacher:0", "port \"0\""),
+            ("teacher:70000", "port \"70000\""),
+            ("ftp://teacher:1", "unknown scheme \"ftp\""),
+            ("::1:50051", "expected host:port"),
+        ] {
+            let e = Discovery::parse(spec, false).unwrap_err().to_string();
+            assert!(e.contains(needle) && e.contains(spec), "{spec}: {e}");
+        }
+    }
 
     #[test]
     fn majority_certainty() {
