@@ -97,8 +97,9 @@ async fn grpc_result_equals_in_process_result() {
     let teachers = Teachers::start(10, "grid-world", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
     let args = learner("grid-world", 11);
     // Without early close every teacher votes in every round, exactly as in-process.
-    let report =
-        student::run(config(args.clone(), &teachers.addrs, &dir.path().join("exact"), false), |_| {}).await.unwrap();
+    let report = student::run(config(args.clone(), &teachers.addrs, &dir.path().join("exact"), false), |_| {})
+        .await
+        .unwrap();
     let exp = Experiment::from_args(&args).unwrap();
     let local = exp.run_trial(0).unwrap();
     assert_eq!(report.csv, to_csv(&exp, &[local.clone()]), "gRPC and in-process runs differ");
@@ -147,8 +148,9 @@ async fn all_teachers_down_the_student_learns_alone() {
         let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
         addrs.push(format!("http://{}", l.local_addr().unwrap()));
     }
-    let report =
-        student::run(config(learner("grid-world", 2), &addrs, &dir.path().join("out"), true), |_| {}).await.unwrap();
+    let report = student::run(config(learner("grid-world", 2), &addrs, &dir.path().join("out"), true), |_| {})
+        .await
+        .unwrap();
     assert_eq!(report.records.len(), 6);
     assert!(report.records.iter().all(|r| r.advised_steps == 0));
     assert_eq!(report.status.teachers_alive, 0);
@@ -159,10 +161,9 @@ async fn all_teachers_down_the_student_learns_alone() {
 async fn budget_exhaustion_mid_run_is_reported() {
     let dir = tempfile::tempdir().unwrap();
     let teachers = Teachers::start(3, "grid-world", PolicyKind::Optimal, BudgetSpec::Fixed(5), dir.path()).await;
-    let report =
-        student::run(config(learner("grid-world", 3), &teachers.addrs, &dir.path().join("out"), false), |_| {})
-            .await
-            .unwrap();
+    let report = student::run(config(learner("grid-world", 3), &teachers.addrs, &dir.path().join("out"), false), |_| {})
+        .await
+        .unwrap();
     assert_eq!(report.records.len(), 6);
     assert_eq!(report.status.budget_spent, vec![5, 5, 5]);
     assert!(report.status.teachers.iter().all(|t| t.exhausted > 0 && t.alive), "{:?}", report.status.teachers);
@@ -236,13 +237,7 @@ async fn three_of_ten_teachers_killed_mid_run() {
             assert!(!report.status.teachers[i].alive);
             assert!(report.status.teachers[i].failures > 0);
         } else {
-            assert!(
-                report.status.votes[i] > before[i],
-                "teacher {i} keeps voting: {:?} then {:?}; {:?}",
-                before,
-                report.status.votes,
-                report.status.teachers[i]
-            );
+            assert!(report.status.votes[i] > before[i], "teacher {i} keeps voting: {:?} then {:?}; {:?}", before, report.status.votes, report.status.teachers[i]);
             assert!(report.status.teachers[i].alive);
         }
     }
@@ -278,11 +273,7 @@ async fn killed_student_resumes_to_identical_output() {
         let full = student_cmd(&addrs, &d.join("full"), "a", false).output().unwrap();
         assert!(full.status.success(), "{}", String::from_utf8_lossy(&full.stderr));
         // A run killed with SIGKILL once its second checkpoint is durable.
-        let mut child = student_cmd(&addrs, &d.join("crash"), "b", false)
-            .stderr(Stdio::piped())
-            .stdout(Stdio::null())
-            .spawn()
-            .unwrap();
+        let mut child = student_cmd(&addrs, &d.join("crash"), "b", false).stderr(Stdio::piped()).stdout(Stdio::null()).spawn().unwrap();
         let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
         loop {
             let line = lines.next().expect("the student reports its iterations").unwrap();
