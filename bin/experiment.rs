@@ -61,6 +61,12 @@ enum Command {
         #[arg(long, value_name = "RUNS")]
         timing: Option<usize>,
     },
+    /// Load tools over real teacher processes: fan-out latency, memory (see docs/operations.md).
+    #[command(subcommand)]
+    Load(LoadCommand),
+    /// Restart teachers and students at random for a while, then check every ledger: no lost
+    /// charge, no over-spent budget (see docs/operations.md).
+    Soak(SoakArgs),
     /// Write a teacher policy file (`{"fingerprint": ..., "policy": [...]}`) and print its gain.
     Policy {
         #[command(flatten)]
@@ -72,6 +78,210 @@ enum Command {
         #[arg(long, short)]
         out: Option<PathBuf>,
     },
+}
+
+/// Load tools over real teacher processes (throughput and per-query latency: `teacher bench`).
+#[derive(Subcommand)]
+enum LoadCommand {
+    /// One student's round latency (a RemoteAdvisor::ask_all round) against 1 and N teachers.
+    Fanout {
+        /// Teacher counts to compare.
+        #[arg(long, value_delimiter = ',', default_value = "1,10")]
+        teachers: Vec<usize>,
+        /// The task the teachers serve.
+        #[arg(long, default_value = "block-dude")]
+        domain: String,
+        /// Rounds timed per configuration (at most |S|).
+        #[arg(long, default_value_t = 500)]
+        rounds: usize,
+        /// Per-round deadline in milliseconds.
+        #[arg(long, default_value_t = 500)]
+        deadline_ms: u64,
+        #[command(flatten)]
+        bins: BinArgs,
+    },
+    /// Resident memory of one teacher holding N students' ledgers (each student's whole budget).
+    Memory {
+        /// Students charged.
+        #[arg(long, default_value_t = 1000)]
+        students: usize,
+        /// The task (each student is charged every state).
+        #[arg(long, default_value = "block-dude")]
+        domain: String,
+        /// Concurrent AdviseBatch calls while charging.
+        #[arg(long, default_value_t = 8)]
+        concurrency: usize,
+        #[command(flatten)]
+        bins: BinArgs,
+    },
+}
+
+/// Where the binaries and the scratch files are.
+#[derive(Args)]
+struct BinArgs {
+    /// Folder holding the teacher and student binaries [default: this program's folder].
+    #[arg(long, value_name = "DIR")]
+    bin_dir: Option<PathBuf>,
+    /// Scratch folder for ledgers and logs [default: a new folder under the system temp dir].
+    #[arg(long, value_name = "DIR")]
+    work_dir: Option<PathBuf>,
+}
+
+impl BinArgs {
+    fn exe(&self, name: &str) -> Result<PathBuf> {
+        let p = policy_advice::load::procs::sibling_exe(self.bin_dir.as_deref(), name);
+        if !p.exists() {
+            anyhow::bail!("{} not found: build it (cargo build --release) or give --bin-dir", p.display());
+        }
+        Ok(p)
+    }
+
+    /// The scratch folder and, when it is a temporary one, its guard.
+    fn work(&self, what: &str) -> Result<(PathBuf, Option<tempfile_dir::TempDir>)> {
+        match &self.work_dir {
+            Some(d) => Ok((d.clone(), None)),
+            None => {
+                let t = tempfile_dir::TempDir::new(what)?;
+                Ok((t.path().to_path_buf(), Some(t)))
+            }
+        }
+    }
+}
+
+/// A scratch folder removed when dropped.
+mod tempfile_dir {
+    use std::path::{Path, PathBuf};
+
+    pub struct TempDir(PathBuf);
+
+    impl TempDir {
+        pub fn new(what: &str) -> std::io::Result<TempDir> {
+            let p = std::env::temp_dir().join(format!("policy-advice-{what}-{}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&p);
+            std::fs::create_dir_all(&p)?;
+            Ok(TempDir(p))
+        }
+        pub fn path(&self) -> &Path {
+            &self.0
+        }
+    }
+
+    impl Drop for TempDir {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}
+
+/// Settings of the soak.
+#[derive(Args)]
+struct SoakArgs {
+    /// How long the faults go on, in minutes (fractions allowed: 0.1 is 6 s).
+    #[arg(long, default_value_t = 10.0)]
+    minutes: f64,
+    /// Seed of the fault schedule and of the simulated students.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Teacher processes.
+    #[arg(long, default_value_t = 5)]
+    teachers: usize,
+    /// Student daemons running at once.
+    #[arg(long, default_value_t = 3)]
+    students: usize,
+    /// Simulated students (unary Advise loops) inside this process.
+    #[arg(long, default_value_t = 6)]
+    probers: usize,
+    /// The task.
+    #[arg(long, default_value = "grid-world")]
+    domain: String,
+    /// Every student's budget at every teacher (below |S|).
+    #[arg(long, default_value_t = 40)]
+    budget: u64,
+    /// Mean seconds between fault events.
+    #[arg(long, default_value_t = 2.0)]
+    mean_interval_secs: f64,
+    #[command(flatten)]
+    bins: BinArgs,
+}
+
+fn load_command(cmd: LoadCommand) -> Result<()> {
+    let rt = tokio::runtime::Runtime::new()?;
+    match cmd {
+        LoadCommand::Fanout { teachers, domain, rounds, deadline_ms, bins } => {
+            let (dir, _guard) = bins.work("fanout")?;
+            let opts = policy_advice::load::FanoutOptions {
+                teacher_exe: bins.exe("teacher")?,
+                dir,
+                domain,
+                teachers,
+                rounds,
+                deadline: std::time::Duration::from_millis(deadline_ms),
+            };
+            print_machine();
+            print!("{}", rt.block_on(policy_advice::load::fanout(&opts))?);
+        }
+        LoadCommand::Memory { students, domain, concurrency, bins } => {
+            let (dir, _guard) = bins.work("memory")?;
+            let opts = policy_advice::load::MemoryOptions {
+                teacher_exe: bins.exe("teacher")?,
+                dir,
+                domain,
+                students,
+                concurrency,
+            };
+            print_machine();
+            print!("{}", rt.block_on(policy_advice::load::memory(&opts))?);
+        }
+    }
+    Ok(())
+}
+
+fn soak_command(a: SoakArgs) -> Result<()> {
+    if !(a.minutes.is_finite() && a.minutes > 0.0) {
+        anyhow::bail!("--minutes {}: expected a positive number", a.minutes);
+    }
+    if !(a.mean_interval_secs.is_finite() && a.mean_interval_secs > 0.0) {
+        anyhow::bail!("--mean-interval-secs {}: expected a positive number", a.mean_interval_secs);
+    }
+    let (dir, _guard) = a.bins.work("soak")?;
+    let mut o = policy_advice::load::soak::SoakOptions::new(
+        a.bins.exe("teacher")?,
+        a.bins.exe("student")?,
+        dir,
+        std::time::Duration::from_secs_f64(a.minutes * 60.0),
+        a.seed,
+    );
+    o.teachers = a.teachers;
+    o.students = a.students;
+    o.probers = a.probers;
+    o.domain = a.domain;
+    o.budget = a.budget;
+    o.mean_interval = std::time::Duration::from_secs_f64(a.mean_interval_secs);
+    print_machine();
+    eprintln!("soak: {} min, files in {}", a.minutes, o.dir.display());
+    let report = tokio::runtime::Runtime::new()?.block_on(policy_advice::load::soak::soak(&o))?;
+    println!("{report}");
+    if !report.ok() {
+        anyhow::bail!("the soak found lost charges, changed answers, over-spent budgets or failed students");
+    }
+    Ok(())
+}
+
+fn print_machine() {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|c| {
+            c.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    println!(
+        "machine: {} cores, {cpu}; load average before the run: {}",
+        std::thread::available_parallelism().map_or(0, |n| n.get()),
+        load.split_whitespace().take(3).collect::<Vec<_>>().join(" ")
+    );
 }
 
 /// Settings of the demo.
@@ -235,6 +445,8 @@ fn main() -> Result<()> {
     let command = cli.command.unwrap_or_else(|| Command::Demo(DemoArgs::default()));
     match command {
         Command::Demo(args) => demo(args),
+        Command::Load(cmd) => load_command(cmd),
+        Command::Soak(args) => soak_command(args),
         Command::Domains { domains, json } => domains_table(&domains, json),
         Command::Export { domain, out } => {
             let m = domains::load(&domain).with_context(|| format!("domain {domain:?}"))?;

@@ -15,6 +15,7 @@
 //! * [`experiment`]: the library side of `experiment run` (method dispatch, tables, CSV);
 //! * [`student`]: the student daemon: live teachers over gRPC, checkpoints, status, outputs;
 //! * [`demo`]: the networked demo of `cargo run --release`;
+//! * [`load`]: load and fault tools over real processes: fan-out latency, memory, the soak;
 //! * [`seeding`]: reproducible seeds for every random choice;
 //! * [`proto`]: the generated gRPC code of the `advice.v1` teacher protocol;
 //! * [`ledger`]: the teacher's durable, group-committed per-student budget ledger;
@@ -32,6 +33,7 @@ pub mod experiment;
 pub mod grand_teacher;
 pub mod http;
 pub mod ledger;
+pub mod load;
 pub mod mdp;
 pub mod measures;
 pub mod mixing;
