@@ -50,6 +50,21 @@ enum Command {
     Describe(DescribeArgs),
     /// Measure Advise latency and throughput (starts its own teacher unless --addr is given).
     Bench(BenchArgs),
+    /// Ask a teacher's gRPC health service; exit 0 when it is SERVING (for container and
+    /// supervisor health checks).
+    Health(HealthArgs),
+}
+
+#[derive(Args)]
+struct HealthArgs {
+    #[command(flatten)]
+    conn: Connection,
+    /// The service to check ("" is the server as a whole).
+    #[arg(long, default_value = "advice.v1.Teacher")]
+    service: String,
+    /// Give up after this many seconds.
+    #[arg(long, default_value_t = 3.0)]
+    timeout_secs: f64,
 }
 
 /// Settings of `teacher serve`. Precedence: flag, then environment variable, then the --config
@@ -212,6 +227,7 @@ fn main() {
         Command::Budget(args) => runtime().and_then(|rt| rt.block_on(budget(args))),
         Command::Describe(args) => runtime().and_then(|rt| rt.block_on(describe(args))),
         Command::Bench(args) => bench_command(args),
+        Command::Health(args) => runtime().and_then(|rt| rt.block_on(health(args))),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
@@ -483,6 +499,10 @@ fn read_file(path: &Path, what: &str) -> Result<Vec<u8>> {
 }
 
 async fn client(conn: &Connection) -> Result<Client> {
+    Ok(teacher_client(channel(conn).await?, conn.token.as_deref())?)
+}
+
+async fn channel(conn: &Connection) -> Result<tonic::transport::Channel> {
     let tls = conn.ca.is_some() || conn.cert.is_some() || conn.addr.starts_with("https://");
     let addr = if conn.addr.contains("://") {
         conn.addr.clone()
@@ -503,8 +523,7 @@ async fn client(conn: &Connection) -> Result<Client> {
     } else {
         None
     };
-    let channel = connect(&addr, tls.as_ref()).await?;
-    Ok(teacher_client(channel, conn.token.as_deref())?)
+    Ok(connect(&addr, tls.as_ref()).await?)
 }
 
 fn code_name(code: tonic::Code) -> &'static str {
@@ -593,6 +612,29 @@ async fn budget(args: BudgetArgs) -> Result<()> {
     let r = c.budget(BudgetRequest { student_id: args.student.clone() }).await.map_err(status)?.into_inner();
     println!("student {}: spent {}, left {}, total {}", r.student_id, r.spent, r.left, r.total);
     Ok(())
+}
+
+async fn health(args: HealthArgs) -> Result<()> {
+    use tonic_health::pb::{health_check_response::ServingStatus, health_client::HealthClient, HealthCheckRequest};
+    let timeout = positive_secs(args.timeout_secs, "--timeout-secs")?;
+    let check = async {
+        let r = HealthClient::new(channel(&args.conn).await?)
+            .check(HealthCheckRequest { service: args.service.clone() })
+            .await
+            .map_err(status)?
+            .into_inner();
+        Ok::<_, anyhow::Error>(r.status())
+    };
+    let s = tokio::time::timeout(timeout, check)
+        .await
+        .map_err(|_| anyhow!("no answer from {} within {timeout:?}", args.conn.addr))??;
+    let name = if args.service.is_empty() { "server" } else { &args.service };
+    if s == ServingStatus::Serving {
+        println!("{name}: SERVING");
+        Ok(())
+    } else {
+        bail!("{name}: {}", s.as_str_name())
+    }
 }
 
 async fn describe(args: DescribeArgs) -> Result<()> {

@@ -1,0 +1,9 @@
+# kubectl apply -k deploy/k8s   (the sweep Jobs are applied on their own, see README)
+apiVersion: kustomize.config.k8s.io/v1beta1
+kind: Kustomization
+resources:
+  - namespace.yaml
+  - teacher-service.yaml
+  - teacher-statefulset.yaml
+  - teacher-pdb.yaml
+  - student-job.yaml
