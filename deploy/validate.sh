@@ -5,13 +5,13 @@
 #   docker-compose       (Debian)  compose.yaml against the Compose schema (`config -q`); the
 #                                  `docker compose` plugin is used instead when it is installed
 #   systemd-analyze      (Debian)  verify the units; `security --offline` scores their hardening
-#   shellcheck           (Debian)  the shell scripts here and in netns/
+#   ShellCheck (shellcheck, Debian) the shell scripts here and in netns/
 #   a static check of the Dockerfile (COPY sources exist, runtime stage is non-root)
 # The image itself is not built: this machine has the docker client but no Docker engine.
 #
 #   deploy/validate.sh            run every check whose tool is installed (others: SKIP)
 #   deploy/validate.sh --install  install the tools first (pip, apt-get), then run everything
-# Exit status: 0 when no check failed (and, with --install, none was skipped).
+# Exit status: 0 when no check failed.
 set -uo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 root="$(cd "$here/.." && pwd)"
