@@ -651,21 +651,21 @@ impl RemoteAdvisor {
         let now = Instant::now();
         let n = self.teachers.len();
         let mut replies: Vec<Option<Reply>> = vec![None; n];
-        let mut pending = FuturesUnordered::new();
-        for i in 0..n {
-            let t = &mut self.teachers[i];
+        let mut asked = Vec::with_capacity(n);
+        for (i, (t, reply)) in self.teachers.iter_mut().zip(replies.iter_mut()).enumerate() {
             if !t.status.present {
                 t.status.absent += 1;
-                replies[i] = Some(Reply::Unavailable("not in the discovery answer".into()));
+                *reply = Some(Reply::Unavailable("not in the discovery answer".into()));
             } else if t.status.refused {
-                replies[i] = Some(Reply::Unavailable("refused the student".into()));
+                *reply = Some(Reply::Unavailable("refused the student".into()));
             } else if t.down_until.is_some_and(|until| until > now) {
                 t.status.skipped += 1;
-                replies[i] = Some(Reply::Unavailable("cooling down after failures".into()));
+                *reply = Some(Reply::Unavailable("cooling down after failures".into()));
             } else {
-                pending.push(self.query(i, state));
+                asked.push(i);
             }
         }
+        let mut pending: FuturesUnordered<_> = asked.into_iter().map(|i| self.query(i, state)).collect();
         let deadline = now + self.options.deadline;
         let mut votes: HashMap<usize, usize> = HashMap::new();
         let mut outstanding = pending.len();
