@@ -148,28 +148,14 @@ async fn startup_waits_for_a_first_answer_then_fails_clearly() {
 }
 
 fn learner(domain: &str, seed: u64, iterations: usize) -> RunArgs {
-    RunArgs {
-        domain: domain.into(),
-        teachers: String::new(),
-        method: "ours".into(),
-        trials: 1,
-        seed,
-        beta: "const:0.5".into(),
-        mix: "per-step".into(),
-        iterations,
-        steps: 200,
-        delta: 0.8,
-        span_bound: 1000.0,
-        confidence_scale: 1.0,
-        budget: "states".into(),
-        tie: "lowest".into(),
-        quorum: 1,
-        rewards: "known".into(),
-        grand_teacher: "online".into(),
-        csv: None,
-        jobs: 1,
-        quiet: true,
-    }
+    let mut args = RunArgs::for_domain(domain);
+    args.teachers = String::new();
+    args.trials = 1;
+    args.seed = seed;
+    args.beta = "const:0.5".into();
+    args.iterations = iterations;
+    args.quiet = true;
+    args
 }
 
 fn student_config(args: RunArgs, answer: &Arc<Answer>, out: &Path, id: &str) -> StudentConfig {
