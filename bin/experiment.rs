@@ -200,6 +200,12 @@ struct SoakArgs {
     /// Mean seconds between fault events.
     #[arg(long, default_value_t = 2.0)]
     mean_interval_secs: f64,
+    /// Iterations of each student daemon's run.
+    #[arg(long, default_value_t = 20)]
+    student_iterations: usize,
+    /// Steps per iteration of each student daemon's run.
+    #[arg(long, default_value_t = 300)]
+    student_steps: u64,
     #[command(flatten)]
     bins: BinArgs,
 }
@@ -257,6 +263,8 @@ fn soak_command(a: SoakArgs) -> Result<()> {
     o.domain = a.domain;
     o.budget = a.budget;
     o.mean_interval = std::time::Duration::from_secs_f64(a.mean_interval_secs);
+    o.student_iterations = a.student_iterations;
+    o.student_steps = a.student_steps;
     print_machine();
     eprintln!("soak: {} min, files in {}", a.minutes, o.dir.display());
     let report = tokio::runtime::Runtime::new()?.block_on(policy_advice::load::soak::soak(&o))?;
