@@ -88,3 +88,43 @@ fn soak_and_load_commands_refuse_bad_settings() {
         assert!(err.contains(needle), "{args:?}: {err}");
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn teacher_health_command_follows_the_health_service() {
+    let dir = tempfile::tempdir().unwrap();
+    let args: Vec<String> = ["--domain", "combination-lock", "--listen", "127.0.0.1:0", "--ledger"]
+        .iter()
+        .map(|s| s.to_string())
+        .chain([dir.path().join("t.redb").display().to_string()])
+        .collect();
+    let mut t = policy_advice::load::procs::spawn_teacher(
+        &[],
+        &exe("teacher"),
+        &args,
+        &dir.path().join("t.log"),
+        Duration::from_secs(30),
+    )
+    .await
+    .unwrap();
+    let url = t.url();
+    let health = |extra: &[&str]| {
+        let out = std::process::Command::new(exe("teacher"))
+            .args(["health", "--addr", &url])
+            .args(extra)
+            .output()
+            .unwrap();
+        (
+            out.status.success(),
+            String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr),
+        )
+    };
+    let (ok, text) = tokio::task::block_in_place(|| health(&[]));
+    assert!(ok && text.contains("advice.v1.Teacher: SERVING"), "{text}");
+    let (ok, text) = tokio::task::block_in_place(|| health(&["--service", ""]));
+    assert!(ok && text.contains("server: SERVING"), "{text}");
+    let (ok, text) = tokio::task::block_in_place(|| health(&["--service", "no.such.Service"]));
+    assert!(!ok && text.contains("NOT_FOUND"), "{text}");
+    assert!(t.proc.terminate(Duration::from_secs(10)).await, "a clean exit on SIGTERM");
+    let (ok, text) = tokio::task::block_in_place(|| health(&[]));
+    assert!(!ok && text.contains("cannot connect"), "{text}");
+}

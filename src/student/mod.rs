@@ -2,7 +2,8 @@
 //! teacher built from the live replies of teachers over gRPC.
 //!
 //! [`run`] connects to the teachers ([`remote::RemoteAdvisor`], which checks every teacher's
-//! fingerprint), then runs the loop one iteration at a time on a blocking thread. After every
+//! fingerprint; with discovery it resolves a name to the teachers and re-resolves it at every
+//! iteration boundary), then runs the loop one iteration at a time on a blocking thread. After every
 //! iteration it writes, atomically, a checkpoint (`checkpoint.json`: counts, cached advice, RNG
 //! state, the curve so far) and the curve (`curve.csv`, same columns as `experiment run`, and
 //! `curve.json`); at the end it writes the cached grand-teacher policy (`grand_teacher.json`)
