@@ -1,7 +1,7 @@
 //! Several hosts on one machine: teachers in network namespaces of their own, the student in
 //! another, joined by veth links to a bridge in a switch namespace (`deploy/netns/lab.sh`). The
 //! student finds the teachers by name (an /etc/hosts inside its namespace that answers with five
-//! addresses: the real `lookup_host` path) and learns; after its second iteration one teacher's
+//! addresses: the real `lookup_host` path) and learns; after its first iteration one teacher's
 //! cable is cut (`ip link set down`) and another is slowed by 300 ms (`tc netem delay 300ms`, or,
 //! where the kernel has no netem qdisc, a delaying relay inside that teacher's namespace). The
 //! student must finish; the cut and the slow teacher must stop voting and miss the round deadline
@@ -23,7 +23,7 @@ use tokio::io::{AsyncBufReadExt, BufReader};
 const TEACHERS: usize = 5;
 const CUT: usize = 3;
 const SLOW: usize = 4;
-const ITERATIONS: usize = 6;
+const ITERATIONS: usize = 7;
 const NAME: &str = "teachers.lab";
 
 fn lab_script() -> PathBuf {
@@ -320,7 +320,7 @@ async fn partitions_and_slow_teachers_are_survived_across_namespaces() {
         .args(["netns", "exec", &format!("{prefix}-st"), env!("CARGO_BIN_EXE_student"), "run"])
         .args(["--domain", "block-dude", "--teachers-dns", &format!("{NAME}:50051"), "--dns-interval-ms", "1000"])
         .args(["--deadline-ms", "100", "--no-early-close", "--beta", "const:0.5", "--seed", "3"])
-        .args(["--iterations", &ITERATIONS.to_string(), "--steps", "150", "--student-id", "netns-student"])
+        .args(["--iterations", &ITERATIONS.to_string(), "--steps", "120", "--student-id", "netns-student"])
         .args(["--status", "127.0.0.1:7070", "--quiet", "--out"])
         .arg(&out)
         .stdin(Stdio::null())
@@ -333,7 +333,7 @@ async fn partitions_and_slow_teachers_are_survived_across_namespaces() {
     lab.student = Some(student);
 
     // Before the faults every teacher votes.
-    next_iteration_line(&mut lines, 2).await;
+    next_iteration_line(&mut lines, 1).await;
     let before = student_status(&prefix);
     for i in 0..TEACHERS {
         assert!(by_addr(&before, &url(i), "votes") > 0, "teacher {i} votes before the faults: {before}");
@@ -346,9 +346,11 @@ async fn partitions_and_slow_teachers_are_survived_across_namespaces() {
     } else {
         lab.relay.as_ref().unwrap().delay_ms.store(300, Ordering::Relaxed);
     }
-    // Iteration 3 was under way during the change; everything after the next report started
-    // with the faults in place.
-    next_iteration_line(&mut lines, 3).await;
+    // The iteration under way during the change may mix both worlds. `a0` was finished when the
+    // faults were already in place, so iteration a0 + 1 had started (maybe before the faults)
+    // and every iteration after it starts with the faults in place: count from the end of a0 + 1.
+    let a0 = student_status(&prefix)["iteration"].as_u64().unwrap() as usize;
+    next_iteration_line(&mut lines, a0 + 1).await;
     let snap = student_status(&prefix);
     let at = snap["iteration"].as_u64().unwrap() as usize;
     assert!(at < ITERATIONS, "the run must go on after the faults (it was at iteration {at})");
