@@ -108,11 +108,8 @@ async fn teacher_health_command_follows_the_health_service() {
     .unwrap();
     let url = t.url();
     let health = |extra: &[&str]| {
-        let out = std::process::Command::new(exe("teacher"))
-            .args(["health", "--addr", &url])
-            .args(extra)
-            .output()
-            .unwrap();
+        let out =
+            std::process::Command::new(exe("teacher")).args(["health", "--addr", &url]).args(extra).output().unwrap();
         (
             out.status.success(),
             String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr),
