@@ -58,8 +58,14 @@ spec:
                 fieldRef:
                   fieldPath: metadata.annotations['batch.kubernetes.io/job-completion-index']
           args:
+            - --domain=combination-lock;grid-world
+            - --teachers=optimal:10;worst:10;random:10
+            - --method=ours,regal,rlpa
+            - --seed=0,1,2,3
+            - --trials=10
+            - --quiet
             - --shard=$(JOB_COMPLETION_INDEX)/8
-            - --out=/results/shards
+            - --out=/results/sweep-shard-$(JOB_COMPLETION_INDEX)-of-8.csv
           resources:
             requests:
               cpu: "1"

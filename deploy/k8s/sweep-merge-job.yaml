@@ -25,10 +25,10 @@ spec:
         - name: merge
           image: policy-advice:0.1.0
           imagePullPolicy: IfNotPresent
-          command: ["experiment", "merge"]
+          # The shard files are named by the sweep Job; a shell expands the glob.
+          command: ["/bin/sh", "-c"]
           args:
-            - /results/shards
-            - --out=/results/merged
+            - experiment merge /results/sweep-shard-*-of-8.csv --out /results/merged.csv
           resources:
             requests:
               cpu: 500m
