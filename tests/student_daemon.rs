@@ -124,18 +124,28 @@ async fn wrong_fingerprint_is_refused_at_start_up() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn all_teachers_down_the_student_learns_alone() {
     let dir = tempfile::tempdir().unwrap();
-    // Ports that nobody listens on.
-    let mut addrs = Vec::new();
-    for _ in 0..3 {
-        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-        addrs.push(format!("http://{}", l.local_addr().unwrap()));
-    }
+    // Ports that nobody listens on, held for the whole test so that no parallel test's server
+    // can be given one of them.
+    let held: Vec<tokio::net::TcpSocket> = (0..3).map(|_| hold_port("127.0.0.1:0".parse().unwrap())).collect();
+    let addrs: Vec<String> = held.iter().map(|s| format!("http://{}", s.local_addr().unwrap())).collect();
     let report =
         student::run(config(learner("grid-world", 2), &addrs, &dir.path().join("out"), true), |_| {}).await.unwrap();
     assert_eq!(report.records.len(), 6);
     assert!(report.records.iter().all(|r| r.advised_steps == 0));
     assert_eq!(report.status.teachers_alive, 0);
     assert!(report.status.teachers.iter().all(|t| !t.alive && t.last_error.is_some()));
+    drop(held);
+}
+
+/// Bind `addr` without listening: connections to it are refused, and while the socket lives
+/// the kernel gives the port to nobody else (so a dead teacher's port cannot come back to life
+/// as another test's server).
+fn hold_port(addr: std::net::SocketAddr) -> tokio::net::TcpSocket {
+    let socket = tokio::net::TcpSocket::new_v4().unwrap();
+    // The killed teacher's connections may linger in TIME_WAIT on the port.
+    socket.set_reuseaddr(true).unwrap();
+    socket.bind(addr).unwrap_or_else(|e| panic!("cannot hold {addr}: {e}"));
+    socket
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -195,7 +205,8 @@ async fn three_of_ten_teachers_killed_mid_run() {
     let addrs: Vec<String> = procs.iter().map(|p| p.addr.clone()).collect();
     let procs = Arc::new(Mutex::new(procs));
     let votes_at_kill = Arc::new(Mutex::new(Vec::new()));
-    let (p, v) = (Arc::clone(&procs), Arc::clone(&votes_at_kill));
+    let held = Arc::new(Mutex::new(Vec::new()));
+    let (p, v, h) = (Arc::clone(&procs), Arc::clone(&votes_at_kill), Arc::clone(&held));
     let mut args = learner("block-dude", 4);
     args.iterations = 8;
     args.beta = "const:0.5".into();
@@ -205,6 +216,8 @@ async fn three_of_ten_teachers_killed_mid_run() {
             for t in procs.iter_mut().take(3) {
                 t.child.kill().unwrap(); // SIGKILL
                 t.child.wait().unwrap();
+                let addr = t.addr.strip_prefix("http://").unwrap().parse().unwrap();
+                h.lock().unwrap().push(hold_port(addr));
             }
             *v.lock().unwrap() = s.votes.clone();
         }
@@ -216,8 +229,8 @@ async fn three_of_ten_teachers_killed_mid_run() {
     for i in 0..10 {
         if i < 3 {
             assert_eq!(report.status.votes[i], before[i], "teacher {i} was killed: its votes stop");
-            assert!(!report.status.teachers[i].alive);
-            assert!(report.status.teachers[i].failures > 0);
+            let t = &report.status.teachers[i];
+            assert!(!t.alive && t.failures > 0, "teacher {i} was killed: {t:?}");
         } else {
             assert!(
                 report.status.votes[i] > before[i],

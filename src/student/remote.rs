@@ -5,8 +5,10 @@
 //! start-up is verified the first time it answers. Each round (one state) asks every teacher
 //! at once and closes when the majority is certain (the leading action has more votes than the
 //! runner-up could still reach) or the per-round deadline passes; stragglers are cancelled.
-//! UNAVAILABLE and transport failures are retried with exponential backoff within the round;
-//! RESOURCE_EXHAUSTED, FAILED_PRECONDITION and authentication errors are final. A teacher whose
+//! Transport failures (UNAVAILABLE, CANCELLED and UNKNOWN from a dropped connection, INTERNAL,
+//! DEADLINE_EXCEEDED) are retried with exponential backoff within the round; RESOURCE_EXHAUSTED
+//! (for this round) and refusals (FAILED_PRECONDITION, INVALID_ARGUMENT, authentication,
+//! UNIMPLEMENTED) are final, and a refused teacher no longer votes. A teacher whose
 //! transport keeps failing is skipped for a cool-down period (doubling up to [`MAX_COOLDOWN`])
 //! so that dead teachers do not cost every round its whole deadline; it is probed again after.
 //! A teacher that is down, slow or out of budget simply does not vote.
@@ -241,7 +243,7 @@ pub struct TeacherStatus {
     pub policy: Option<String>,
     /// Whether its fingerprint has been checked.
     pub verified: bool,
-    /// Whether its last contact succeeded.
+    /// Whether its last contact succeeded (a teacher that refused the student is not alive).
     pub alive: bool,
     /// Whether it refused the student for good (fingerprint, credentials).
     pub refused: bool,
@@ -631,15 +633,15 @@ impl RemoteAdvisor {
                     }
                     Err(s) => match s.code() {
                         Code::ResourceExhausted => return (i, described, Outcome::Exhausted),
-                        Code::Unavailable | Code::Unknown | Code::Internal if attempt < retries => {
+                        code if is_refusal(code) => {
+                            return (i, described, Outcome::Refused(format!("{code}: {}", s.message())))
+                        }
+                        _ if attempt < retries => {
                             attempt += 1;
                             tokio::time::sleep(delay).await;
                             delay *= 2;
                         }
-                        Code::Unavailable | Code::Unknown | Code::Internal => {
-                            return (i, described, Outcome::Failed(format!("{}: {}", s.code(), s.message())))
-                        }
-                        _ => return (i, described, Outcome::Refused(format!("{}: {}", s.code(), s.message()))),
+                        code => return (i, described, Outcome::Failed(format!("{code}: {}", s.message()))),
                     },
                 }
             }
@@ -710,6 +712,7 @@ impl RemoteAdvisor {
                 Outcome::Refused(message) => {
                     tracing::warn!(teacher = %t.status.addr, %message, "teacher refused the student; it no longer votes");
                     t.status.refused = true;
+                    t.status.alive = false;
                     t.status.last_error = Some(message.clone());
                     Reply::Unavailable(message)
                 }
@@ -792,6 +795,24 @@ async fn resolve_forever(spec: Discovery, tx: Arc<watch::Sender<Vec<SocketAddr>>
             }
         }
     }
+}
+
+/// Whether a status is the teacher's deliberate, final answer to this student (wrong task,
+/// bad request, credentials, not an advice server) rather than a failure of the teacher or the
+/// transport. A connection that drops mid-call surfaces as CANCELLED or UNKNOWN, a server
+/// that is going away as UNAVAILABLE: those are retried, never taken as a refusal.
+fn is_refusal(code: Code) -> bool {
+    matches!(
+        code,
+        Code::InvalidArgument
+            | Code::FailedPrecondition
+            | Code::Unauthenticated
+            | Code::PermissionDenied
+            | Code::Unimplemented
+            | Code::NotFound
+            | Code::OutOfRange
+            | Code::AlreadyExists
+    )
 }
 
 /// Whether the leading action wins whatever the `outstanding` replies say (strictly, so no
