@@ -842,8 +842,20 @@ impl Advisor for RemoteAdvisor {
 
 #[cfg(test)]
 mod tests {
-    use super::{decided, Discovery};
+    use super::{decided, is_refusal, Discovery};
     use std::collections::HashMap;
+    use tonic::Code;
+
+    #[test]
+    fn a_dropped_connection_is_not_a_refusal() {
+        // A teacher SIGKILLed mid-call surfaces as CANCELLED ("operation was canceled").
+        for code in [Code::Cancelled, Code::Unknown, Code::Unavailable, Code::Internal, Code::DeadlineExceeded] {
+            assert!(!is_refusal(code), "{code:?}");
+        }
+        for code in [Code::FailedPrecondition, Code::InvalidArgument, Code::PermissionDenied, Code::Unimplemented] {
+            assert!(is_refusal(code), "{code:?}");
+        }
+    }
 
     #[test]
     fn discovery_names() {
