@@ -8,6 +8,7 @@ use policy_advice::evaluation::{self, manifest::Manifest};
 use policy_advice::mdp::{json, Mdp};
 use policy_advice::policies::{Policy, PolicyKind};
 use policy_advice::solver::{evaluate_deterministic, solve, SolveOptions};
+use policy_advice::{out, outln};
 use std::io::Write;
 use std::path::PathBuf;
 
@@ -244,7 +245,7 @@ fn load_command(cmd: LoadCommand) -> Result<()> {
                 deadline: std::time::Duration::from_millis(deadline_ms),
             };
             print_machine();
-            print!("{}", rt.block_on(policy_advice::load::fanout(&opts))?);
+            out!("{}", rt.block_on(policy_advice::load::fanout(&opts))?);
         }
         LoadCommand::Memory { students, domain, concurrency, bins } => {
             let (dir, _guard) = bins.work("memory")?;
@@ -256,7 +257,7 @@ fn load_command(cmd: LoadCommand) -> Result<()> {
                 concurrency,
             };
             print_machine();
-            print!("{}", rt.block_on(policy_advice::load::memory(&opts))?);
+            out!("{}", rt.block_on(policy_advice::load::memory(&opts))?);
         }
     }
     Ok(())
@@ -288,7 +289,7 @@ fn soak_command(a: SoakArgs) -> Result<()> {
     print_machine();
     eprintln!("soak: {} min, files in {}", a.minutes, o.dir.display());
     let report = tokio::runtime::Runtime::new()?.block_on(policy_advice::load::soak::soak(&o))?;
-    println!("{report}");
+    outln!("{report}");
     if !report.ok() {
         anyhow::bail!("the soak found lost charges, changed answers, over-spent budgets or failed students");
     }
@@ -305,7 +306,7 @@ fn print_machine() {
         })
         .unwrap_or_else(|| "unknown CPU".into());
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    println!(
+    outln!(
         "machine: {} cores, {cpu}; load average before the run: {}",
         std::thread::available_parallelism().map_or(0, |n| n.get()),
         load.split_whitespace().take(3).collect::<Vec<_>>().join(" ")
@@ -364,9 +365,9 @@ fn demo(args: DemoArgs) -> Result<()> {
         progress: true,
     };
     let report = tokio::runtime::Runtime::new()?.block_on(policy_advice::demo::run(options))?;
-    println!("{}", report.table);
+    outln!("{}", report.table);
     for f in &report.files {
-        println!("wrote {}", f.display());
+        outln!("wrote {}", f.display());
     }
     Ok(())
 }
@@ -423,9 +424,16 @@ fn domains_table(specs: &[String], as_json: bool) -> Result<()> {
     let defaults: Vec<String> = domains::BUILT_IN.iter().map(|s| s.to_string()).collect();
     let specs = if specs.is_empty() { &defaults } else { specs };
     if !as_json {
-        println!(
+        outln!(
             "{:<28} {:>6} {:>4} {:>7} {:>8} {:>12} {:>9}  {:<32}  notes",
-            "domain", "|S|", "|A|", "pairs", "nnz", "gain", "span", "fingerprint"
+            "domain",
+            "|S|",
+            "|A|",
+            "pairs",
+            "nnz",
+            "gain",
+            "span",
+            "fingerprint"
         );
     }
     for spec in specs {
@@ -449,9 +457,9 @@ fn domains_table(specs: &[String], as_json: bool) -> Result<()> {
                 "transitions": m.n_transitions(), "gain": sol.gain, "span": sol.span,
                 "fingerprint": m.fingerprint(), "notes": notes,
             });
-            println!("{row}");
+            outln!("{row}");
         } else {
-            println!(
+            outln!(
                 "{:<28} {:>6} {:>4} {:>7} {:>8} {:>12.6} {:>9.4}  {:<32}  {}",
                 m.name(),
                 m.n_states(),
@@ -469,13 +477,6 @@ fn domains_table(specs: &[String], as_json: bool) -> Result<()> {
 }
 
 fn main() -> Result<()> {
-    // Behave like other Unix tools when the reader of stdout goes away (`experiment | head`):
-    // end quietly instead of panicking in println!.
-    #[cfg(unix)]
-    // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
-    unsafe {
-        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
-    }
     let cli = Cli::parse();
     let command = cli.command.unwrap_or_else(|| Command::Demo(DemoArgs::default()));
     match command {
@@ -508,7 +509,7 @@ fn main() -> Result<()> {
                 v["bias"] = serde_json::json!(sol.bias);
                 v["q"] = serde_json::json!(sol.q);
             }
-            println!("{v}");
+            outln!("{v}");
             Ok(())
         }
         Command::Run(args) => {
@@ -517,7 +518,7 @@ fn main() -> Result<()> {
         }
         Command::Figure1(args) => {
             let fig = evaluation::figure1::run(&args.options(&Manifest::command_line()))?;
-            println!(
+            outln!(
                 "{}\nruns took {:.2} s; wrote {} files to {}",
                 fig.summary,
                 fig.run_seconds,
@@ -528,22 +529,22 @@ fn main() -> Result<()> {
         }
         Command::Rho(args) => {
             evaluation::rho::run(&args, &Manifest::command_line())?;
-            print!("{}", std::fs::read_to_string(args.out.join("rho.md"))?);
+            out!("{}", std::fs::read_to_string(args.out.join("rho.md"))?);
             Ok(())
         }
         Command::Transfer(args) => {
             let report = evaluation::transfer::run(&args, &Manifest::command_line())?;
-            print!("{}", evaluation::transfer::markdown(&report));
+            out!("{}", evaluation::transfer::markdown(&report));
             Ok(())
         }
         Command::Sweep(args) => {
             let path = evaluation::sweep::run(&args, &Manifest::command_line())?;
-            println!("wrote {}", path.display());
+            outln!("wrote {}", path.display());
             Ok(())
         }
         Command::Merge { files, out } => {
             let rows = evaluation::sweep::merge(&files, &out)?;
-            println!("merged {} files, {rows} rows, into {}", files.len(), out.display());
+            outln!("merged {} files, {rows} rows, into {}", files.len(), out.display());
             Ok(())
         }
         Command::Policy { task, kind, out } => {

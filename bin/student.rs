@@ -8,6 +8,7 @@ use policy_advice::experiment::RunArgs;
 use policy_advice::service::client::ClientTls;
 use policy_advice::student::remote::{Discovery, RemoteOptions};
 use policy_advice::student::{self, StudentConfig};
+use policy_advice::{out, outln};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -247,7 +248,7 @@ async fn run(cmd: RunCommand) -> Result<()> {
     tokio::select! {
         r = work => {
             let report = r?;
-            println!("{}", report.csv.trim_end());
+            outln!("{}", report.csv.trim_end());
             eprintln!("results in {}", out.display());
             Ok(())
         }
@@ -274,13 +275,6 @@ async fn shutdown_signal() {
 }
 
 fn main() -> Result<()> {
-    // Behave like other Unix tools when the reader of stdout goes away (`experiment | head`):
-    // end quietly instead of panicking in println!.
-    #[cfg(unix)]
-    // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
-    unsafe {
-        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
-    }
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_env_filter(
@@ -300,7 +294,7 @@ fn main() -> Result<()> {
         Command::Run(cmd) => runtime.block_on(run(*cmd)),
         Command::Status { addr } => {
             let body = runtime.block_on(policy_advice::http::get(addr, "/status"))?;
-            print!("{body}");
+            out!("{body}");
             Ok(())
         }
     }

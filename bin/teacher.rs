@@ -10,6 +10,7 @@ use policy_advice::proto::v1::{
 use policy_advice::service::bench::{self, BenchOptions};
 use policy_advice::service::client::{connect, teacher_client, Client, ClientTls};
 use policy_advice::service::{BudgetSpec, Limits, Teacher, TeacherConfig, TlsPem, TokenMap};
+use policy_advice::{out, outln};
 use std::io::{BufRead, Write};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -566,7 +567,7 @@ async fn ask(args: AskArgs) -> Result<()> {
     let d = fetch_describe(&mut c).await?;
     let fingerprint = args.fingerprint.clone().unwrap_or_else(|| d.fingerprint.clone());
     let line = |state: u64, action: u32, charged: bool, left: u64| {
-        println!(
+        outln!(
             "state {state}: action {action} ({}), {}, budget left {left}",
             action_name(&d, action),
             if charged { "charged" } else { "not charged (asked before)" }
@@ -592,15 +593,15 @@ async fn ask(args: AskArgs) -> Result<()> {
             Some(advise_result::Result::Advice(a)) => line(a.state, a.action, a.charged, a.budget_left),
             Some(advise_result::Result::Error(e)) => {
                 failed += 1;
-                println!("state {state}: {}: {}", code_name(tonic::Code::from_i32(e.code)), e.message)
+                outln!("state {state}: {}: {}", code_name(tonic::Code::from_i32(e.code)), e.message)
             }
             None => {
                 failed += 1;
-                println!("state {state}: no result")
+                outln!("state {state}: no result")
             }
         }
     }
-    println!("{} charged, budget left {}", r.charged, r.budget_left);
+    outln!("{} charged, budget left {}", r.charged, r.budget_left);
     if failed > 0 {
         bail!("{failed} of {} states were refused", args.state.len());
     }
@@ -610,7 +611,7 @@ async fn ask(args: AskArgs) -> Result<()> {
 async fn budget(args: BudgetArgs) -> Result<()> {
     let mut c = client(&args.conn).await?;
     let r = c.budget(BudgetRequest { student_id: args.student.clone() }).await.map_err(status)?.into_inner();
-    println!("student {}: spent {}, left {}, total {}", r.student_id, r.spent, r.left, r.total);
+    outln!("student {}: spent {}, left {}, total {}", r.student_id, r.spent, r.left, r.total);
     Ok(())
 }
 
@@ -630,7 +631,7 @@ async fn health(args: HealthArgs) -> Result<()> {
         .map_err(|_| anyhow!("no answer from {} within {timeout:?}", args.conn.addr))??;
     let name = if args.service.is_empty() { "server" } else { &args.service };
     if s == ServingStatus::Serving {
-        println!("{name}: SERVING");
+        outln!("{name}: SERVING");
         Ok(())
     } else {
         bail!("{name}: {}", s.as_str_name())
@@ -640,13 +641,13 @@ async fn health(args: HealthArgs) -> Result<()> {
 async fn describe(args: DescribeArgs) -> Result<()> {
     let mut c = client(&args.conn).await?;
     let d = fetch_describe(&mut c).await?;
-    println!("task         {}", d.task);
-    println!("fingerprint  {}", d.fingerprint);
-    println!("states       {}", d.states);
-    println!("actions      {} ({})", d.actions, d.action_names.join(", "));
-    println!("policy       {}", d.policy);
-    println!("budget       {} per student", d.default_budget);
-    println!("tokens       {}", if d.tokens_required { "required" } else { "not required" });
+    outln!("task         {}", d.task);
+    outln!("fingerprint  {}", d.fingerprint);
+    outln!("states       {}", d.states);
+    outln!("actions      {} ({})", d.actions, d.action_names.join(", "));
+    outln!("policy       {}", d.policy);
+    outln!("budget       {} per student", d.default_budget);
+    outln!("tokens       {}", if d.tokens_required { "required" } else { "not required" });
     Ok(())
 }
 
@@ -719,11 +720,11 @@ fn bench_command(args: BenchArgs) -> Result<()> {
     let load_before = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let report = rt.block_on(bench::run(&opts))?;
     drop(rt);
-    println!(
+    outln!(
         "teacher at {addr}{}",
         if child.is_some() { " (started by the benchmark, durable ledger in a temp dir)" } else { "" }
     );
-    println!(
+    outln!(
         "machine: {} cores, {}",
         std::thread::available_parallelism().map_or(0, |n| n.get()),
         std::fs::read_to_string("/proc/cpuinfo")
@@ -736,8 +737,8 @@ fn bench_command(args: BenchArgs) -> Result<()> {
                 .to_string()))
             .unwrap_or_else(|| "unknown CPU".into())
     );
-    println!("load average before the run: {}", load_before.split_whitespace().take(3).collect::<Vec<_>>().join(" "));
-    print!("{report}");
+    outln!("load average before the run: {}", load_before.split_whitespace().take(3).collect::<Vec<_>>().join(" "));
+    out!("{report}");
     drop(child);
     Ok(())
 }

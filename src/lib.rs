@@ -23,7 +23,8 @@
 //! * [`service`]: the teacher gRPC server, its configuration, metrics and client helpers;
 //! * [`plot`]: SVG and PNG figures;
 //! * [`http`]: the small HTTP endpoints (metrics, status);
-//! * [`cli_config`]: TOML config files for the command-line tools.
+//! * [`cli_config`]: TOML config files for the command-line tools;
+//! * [`stdout`]: command results on standard output, ending quietly when the reader goes away.
 
 pub mod advisor;
 pub mod baselines;
@@ -46,4 +47,5 @@ pub mod regal;
 pub mod seeding;
 pub mod service;
 pub mod solver;
+pub mod stdout;
 pub mod student;

@@ -286,6 +286,12 @@ async fn killed_student_resumes_to_identical_output() {
                 break;
             }
         }
+        // SIGPIPE must stay ignored: hyper writes with writev(2), and a teacher that resets its
+        // connection would otherwise kill the student with the signal.
+        let proc_status = std::fs::read_to_string(format!("/proc/{}/status", child.id())).unwrap();
+        let ignored = proc_status.lines().find_map(|l| l.strip_prefix("SigIgn:")).unwrap().trim();
+        let ignored = u64::from_str_radix(ignored, 16).unwrap();
+        assert!(ignored & (1 << (libc::SIGPIPE - 1)) != 0, "SIGPIPE is not ignored: SigIgn {ignored:x}");
         child.kill().unwrap();
         let status = child.wait().unwrap();
         assert!(!status.success(), "the student was killed");
@@ -310,16 +316,14 @@ async fn killed_student_resumes_to_identical_output() {
 async fn status_endpoint_reports_progress() {
     let dir = tempfile::tempdir().unwrap();
     let teachers = Teachers::start(2, "combination-lock", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
-    let probe = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    let addr = probe.local_addr().unwrap();
-    drop(probe);
     let mut cfg = config(learner("combination-lock", 5), &teachers.addrs, &dir.path().join("out"), true);
-    cfg.status = Some(addr);
+    cfg.status = Some("127.0.0.1:0".parse().unwrap());
     let seen = Arc::new(Mutex::new(None));
     let s2 = Arc::clone(&seen);
     let handle = tokio::runtime::Handle::current();
     let report = student::run(cfg, move |s| {
         if s.iteration == 3 {
+            let addr = s.status_endpoint.expect("the status endpoint reports where it listens");
             let body = handle.block_on(policy_advice::http::get(addr, "/status")).unwrap();
             *s2.lock().unwrap() = Some(body);
         }

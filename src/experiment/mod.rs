@@ -444,7 +444,7 @@ pub fn execute(args: &RunArgs) -> Result<RunOutput, ExperimentError> {
 pub fn run(args: &RunArgs) -> Result<RunOutput, ExperimentError> {
     let out = execute(args)?;
     if !args.quiet {
-        print!("{}", out.table);
+        crate::out!("{}", out.table);
     }
     if let Some(path) = &args.csv {
         std::fs::write(path, &out.csv)

@@ -115,6 +115,9 @@ pub struct Status {
     pub teachers: Vec<TeacherStatus>,
     /// Whether the run has finished.
     pub done: bool,
+    /// The address the status endpoint is bound to (so that `--status 127.0.0.1:0` can be
+    /// found), if it runs.
+    pub status_endpoint: Option<SocketAddr>,
 }
 
 /// The result of a finished run.
@@ -192,7 +195,7 @@ pub fn group_label(teachers: &[TeacherStatus]) -> String {
     parts.iter().map(|(k, n)| format!("{k}:{n}")).collect::<Vec<_>>().join(",")
 }
 
-fn status_of(exp: &Experiment, run: &MixingRun, advisor: &RemoteAdvisor) -> Status {
+fn status_of(exp: &Experiment, run: &MixingRun, advisor: &RemoteAdvisor, endpoint: Option<SocketAddr>) -> Status {
     let records = run.records();
     let last = records.last();
     let steps = last.map_or(0, |r| r.cumulative_steps);
@@ -213,6 +216,7 @@ fn status_of(exp: &Experiment, run: &MixingRun, advisor: &RemoteAdvisor) -> Stat
         teachers_alive: advisor.alive(),
         teachers: advisor.status(),
         done: run.is_done(),
+        status_endpoint: endpoint,
     }
 }
 
@@ -278,29 +282,31 @@ where
     exp.teachers = group_label(&advisor.status());
     tracing::info!(teachers = %exp.teachers, alive = advisor.alive(), "connected to teachers");
 
-    let status = Arc::new(Mutex::new(status_of(&exp, &run, &advisor)));
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let status_server = match config.status {
-        Some(addr) => {
-            let listener = tokio::net::TcpListener::bind(addr)
+    let listener = match config.status {
+        Some(addr) => Some(
+            tokio::net::TcpListener::bind(addr)
                 .await
-                .map_err(|e| StudentError::File { path: format!("status address {addr}"), message: e.to_string() })?;
-            let bound = listener.local_addr().ok();
-            tracing::info!(addr = ?bound, "status endpoint: GET /status");
-            let shared = Arc::clone(&status);
-            let route = move |path: &str| match path {
-                "/status" | "/" => Some(crate::http::Page {
-                    content_type: "application/json",
-                    body: json(&*shared.lock().expect("status lock")),
-                }),
-                _ => None,
-            };
-            Some(tokio::spawn(crate::http::serve(listener, route, async {
-                let _ = stop_rx.await;
-            })))
-        }
+                .map_err(|e| StudentError::File { path: format!("status address {addr}"), message: e.to_string() })?,
+        ),
         None => None,
     };
+    let endpoint = listener.as_ref().and_then(|l| l.local_addr().ok());
+    let status = Arc::new(Mutex::new(status_of(&exp, &run, &advisor, endpoint)));
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let status_server = listener.map(|listener| {
+        tracing::info!(addr = ?endpoint, "status endpoint: GET /status");
+        let shared = Arc::clone(&status);
+        let route = move |path: &str| match path {
+            "/status" | "/" => Some(crate::http::Page {
+                content_type: "application/json",
+                body: json(&*shared.lock().expect("status lock")),
+            }),
+            _ => None,
+        };
+        tokio::spawn(crate::http::serve(listener, route, async {
+            let _ = stop_rx.await;
+        }))
+    });
 
     let shared = Arc::clone(&status);
     let progress = config.progress;
@@ -329,7 +335,7 @@ where
             };
             write_atomic(&checkpoint_path, &serde_json::to_string(&cp).expect("checkpoints serialise"))?;
             csv = write_curve(&exp, &run, &out)?;
-            let s = status_of(&exp, &run, &advisor);
+            let s = status_of(&exp, &run, &advisor, endpoint);
             tracing::info!(
                 iteration = record.iteration,
                 average_reward = record.average_reward,
@@ -357,7 +363,7 @@ where
             });
             write_atomic(&out.join("grand_teacher.json"), &json(&doc))?;
         }
-        let status = status_of(&exp, &run, &advisor);
+        let status = status_of(&exp, &run, &advisor, endpoint);
         write_atomic(&out.join("summary.json"), &json(&status))?;
         *shared.lock().expect("status lock") = status.clone();
         Ok((StudentReport { status, records: run.records().to_vec(), csv }, advisor))
