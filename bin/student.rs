@@ -4,7 +4,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, CommandFactory, Parser, Subcommand};
-use policy_advice::experiment::RunArgs;
+use policy_advice::experiment::{LearnerArgs, RunArgs};
 use policy_advice::service::client::ClientTls;
 use policy_advice::student::remote::{Discovery, RemoteOptions};
 use policy_advice::student::{self, StudentConfig};
@@ -73,39 +73,12 @@ struct RunCommand {
     /// ours (the mixing loop) or reuse:<psi> (probabilistic policy reuse).
     #[arg(long, default_value = "ours")]
     method: String,
-    /// beta schedule: exp:<p>, linear:<k>, const:<b>, list:<b1>,<b2>,..., none.
-    #[arg(long, default_value = "exp:0.5")]
-    beta: String,
-    /// per-step or per-iteration mixing.
-    #[arg(long, default_value = "per-step")]
-    mix: String,
-    /// Iterations m.
-    #[arg(long, default_value_t = 10)]
-    iterations: usize,
-    /// Steps per iteration T_i.
-    #[arg(long, default_value_t = 200)]
-    steps: u64,
     /// Seed of every random choice of the run.
     #[arg(long, default_value_t = 0, env = "STUDENT_SEED")]
     seed: u64,
-    /// REGAL.C's confidence parameter delta.
-    #[arg(long, default_value_t = 0.8)]
-    delta: f64,
-    /// REGAL.C's span bound H (task reward units).
-    #[arg(long = "span-bound", default_value_t = 1000.0)]
-    span_bound: f64,
-    /// Scale of the confidence radius (1 = the paper's).
-    #[arg(long = "confidence-scale", default_value_t = 1.0)]
-    confidence_scale: f64,
-    /// Tie rule of the vote: lowest, first-teacher, random:<seed>.
-    #[arg(long, default_value = "lowest")]
-    tie: String,
-    /// Votes needed for advice.
-    #[arg(long, default_value_t = 1)]
-    quorum: usize,
-    /// known or estimated rewards.
-    #[arg(long, default_value = "known")]
-    rewards: String,
+    /// The learner's knobs, the same as `experiment run`'s.
+    #[command(flatten)]
+    learner: LearnerArgs,
     /// Output folder.
     #[arg(long, default_value = "student-run", env = "STUDENT_OUT")]
     out: PathBuf,
@@ -172,21 +145,12 @@ impl RunCommand {
     }
 
     fn config(&self) -> Result<StudentConfig> {
-        let mut learner = RunArgs::for_domain(&self.domain);
-        learner.method = self.method.clone();
-        learner.trials = 1;
-        learner.seed = self.seed;
-        learner.beta = self.beta.clone();
-        learner.mix = self.mix.clone();
-        learner.iterations = self.iterations;
-        learner.steps = self.steps;
-        learner.delta = self.delta;
-        learner.span_bound = self.span_bound;
-        learner.confidence_scale = self.confidence_scale;
-        learner.tie = self.tie.clone();
-        learner.quorum = self.quorum;
-        learner.rewards = self.rewards.clone();
-        learner.quiet = true;
+        let mut args = RunArgs::for_domain(&self.domain);
+        args.method = self.method.clone();
+        args.trials = 1;
+        args.seed = self.seed;
+        args.learner = self.learner.clone();
+        args.quiet = true;
         let tls = if self.tls_ca.is_some() || self.tls_cert.is_some() || self.tls_domain.is_some() {
             Some(ClientTls {
                 ca: self.tls_ca.as_ref().map(read).transpose()?,
@@ -216,7 +180,7 @@ impl RunCommand {
             None => None,
         };
         Ok(StudentConfig {
-            learner,
+            learner: args,
             teachers: self.teachers()?,
             remote: RemoteOptions {
                 student_id: self.student_id.clone(),

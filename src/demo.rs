@@ -99,9 +99,9 @@ fn learner(o: &DemoOptions, method: &str) -> RunArgs {
     args.method = method.into();
     args.trials = o.trials;
     args.seed = o.seed;
-    args.beta = o.beta.clone();
-    args.iterations = o.iterations;
-    args.steps = o.steps;
+    args.learner.beta = o.beta.clone();
+    args.learner.iterations = o.iterations;
+    args.learner.steps = o.steps;
     args.quiet = true;
     args
 }

@@ -152,8 +152,8 @@ fn learner(domain: &str, seed: u64, iterations: usize) -> RunArgs {
     args.teachers = String::new();
     args.trials = 1;
     args.seed = seed;
-    args.beta = "const:0.5".into();
-    args.iterations = iterations;
+    args.learner.beta = "const:0.5".into();
+    args.learner.iterations = iterations;
     args.quiet = true;
     args
 }

@@ -33,8 +33,8 @@ fn optimal_policy_averages_to_lambda_star() {
     // E[R(T)] = lambda* T + h*(start) - E h*(s_T), so the mean average reward is within
     // sp(h*)/T of lambda*, plus sampling error: we allow 4 standard errors on top.
     let mut a = paper_args("grid-world", "optimal", "optimal:1", 20, 3);
-    a.iterations = 4;
-    a.steps = 2500;
+    a.learner.iterations = 4;
+    a.learner.steps = 2500;
     let exp = Experiment::from_args(&a).unwrap();
     let curves = exp.run_trials().unwrap();
     let per_trial: Vec<f64> = curves

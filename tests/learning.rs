@@ -240,9 +240,9 @@ fn a_resumed_run_reproduces_the_uninterrupted_one() {
 fn identical_seeds_give_identical_csv() {
     let mut args = RunArgs::for_domain("combination-lock");
     args.teachers = "random:6,optimal:2".into();
-    args.tie = "random:3".into();
+    args.learner.tie = "random:3".into();
     args.trials = 3;
-    args.iterations = 4;
+    args.learner.iterations = 4;
     let a = experiment::execute(&args).unwrap().csv;
     let b = experiment::execute(&args).unwrap().csv;
     assert_eq!(a, b);
@@ -265,7 +265,7 @@ fn every_method_runs_and_writes_its_rows() {
         let mut args = RunArgs::for_domain("combination-lock:n=4");
         args.method = method.into();
         args.trials = 2;
-        args.iterations = 3;
+        args.learner.iterations = 3;
         args.teachers = "optimal:2,worst:1".into();
         args.quiet = true;
         let path = dir.path().join(format!("{}.csv", method.replace(':', "_")));

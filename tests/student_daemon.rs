@@ -19,7 +19,7 @@ fn learner(domain: &str, seed: u64) -> RunArgs {
     let mut args = RunArgs::for_domain(domain);
     args.trials = 1;
     args.seed = seed;
-    args.iterations = 6;
+    args.learner.iterations = 6;
     args
 }
 
@@ -208,8 +208,8 @@ async fn three_of_ten_teachers_killed_mid_run() {
     let held = Arc::new(Mutex::new(Vec::new()));
     let (p, v, h) = (Arc::clone(&procs), Arc::clone(&votes_at_kill), Arc::clone(&held));
     let mut args = learner("block-dude", 4);
-    args.iterations = 8;
-    args.beta = "const:0.5".into();
+    args.learner.iterations = 8;
+    args.learner.beta = "const:0.5".into();
     let report = student::run(config(args, &addrs, &dir.path().join("out"), false), move |s| {
         if s.iteration == 1 {
             let mut procs = p.lock().unwrap();

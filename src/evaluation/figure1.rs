@@ -233,8 +233,8 @@ pub fn run(o: &Figure1Options) -> Result<Figure1, EvalError> {
         let mut row = Vec::new();
         for (method, group) in &settings {
             let mut a = paper_args(d, method, group, o.trials, o.seed);
-            a.iterations = iterations;
-            a.steps = steps;
+            a.learner.iterations = iterations;
+            a.learner.steps = steps;
             a.jobs = o.jobs;
             row.push(Experiment::from_args(&a)?);
         }

@@ -142,8 +142,8 @@ pub fn run(o: &RhoOptions, command: &str) -> Result<Vec<RhoRow>, EvalError> {
     for d in &o.domains {
         let mk = |method: &str, group: &str| -> Result<Experiment, EvalError> {
             let mut a = paper_args(d, method, group, o.trials, o.seed);
-            a.iterations = o.iterations;
-            a.steps = o.steps;
+            a.learner.iterations = o.iterations;
+            a.learner.steps = o.steps;
             a.jobs = o.jobs;
             Ok(Experiment::from_args(&a)?)
         };

@@ -118,12 +118,12 @@ pub fn grid(o: &SweepOptions) -> Result<Vec<Point>, EvalError> {
                             let mut a = RunArgs::for_domain(d);
                             a.teachers = t.clone();
                             a.method = m.clone();
-                            a.beta = b.clone();
+                            a.learner.beta = b.clone();
                             a.budget = g.clone();
                             a.seed = s;
                             a.trials = o.trials;
-                            a.iterations = o.iterations;
-                            a.steps = o.steps;
+                            a.learner.iterations = o.iterations;
+                            a.learner.steps = o.steps;
                             a.jobs = o.jobs;
                             a.quiet = true;
                             points.push(Point { index: points.len(), args: a });
@@ -156,7 +156,7 @@ pub fn execute(o: &SweepOptions) -> Result<String, EvalError> {
     for (p, exp) in experiments {
         let curves = exp.run_trials()?;
         let text = to_csv(&exp, &curves);
-        let prefix = format!("{},{},{},{},", p.index, p.args.seed, field(&p.args.beta), field(&p.args.budget));
+        let prefix = format!("{},{},{},{},", p.index, p.args.seed, field(&p.args.learner.beta), field(&p.args.budget));
         for row in text.lines().skip(1) {
             out.push_str(&prefix);
             out.push_str(row);

@@ -202,8 +202,8 @@ pub fn run(o: &TransferOptions, command: &str) -> Result<TransferReport, EvalErr
     let horizon = o.iterations as u64 * o.steps;
     let mk = |domain: &str, method: &str, teachers: &str| -> Result<Experiment, EvalError> {
         let mut a = paper_args(domain, method, teachers, o.trials, o.seed);
-        a.iterations = o.iterations;
-        a.steps = o.steps;
+        a.learner.iterations = o.iterations;
+        a.learner.steps = o.steps;
         a.jobs = o.jobs;
         Ok(Experiment::from_args(&a)?)
     };

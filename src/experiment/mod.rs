@@ -82,24 +82,10 @@ fn invalid(field: &'static str, message: impl Into<String>) -> ExperimentError {
     ExperimentError::Invalid { field, message: message.into() }
 }
 
-/// The options of `experiment run` (clap derives the command line from them).
+/// The learner's knobs (the mixing loop, REGAL.C and the vote), shared by `experiment run` and
+/// `student run` so that both take the same flags with the same defaults.
 #[derive(clap::Args, Clone, Debug)]
-pub struct RunArgs {
-    /// Task: combination-lock[:n=..], grid-world[:map=..,p=..], block-dude, mdp:<file.json>.
-    #[arg(long)]
-    pub domain: String,
-    /// Teacher group: optimal:10, worst:10, random:10, or a mixture like optimal:3,worst:7.
-    #[arg(long, default_value = "optimal:10")]
-    pub teachers: String,
-    /// ours | regal | rlpa | reuse:<psi> | optimal | early | importance:<t> | mistake[:<t>].
-    #[arg(long, default_value = "ours")]
-    pub method: String,
-    /// Number of trials.
-    #[arg(long, default_value_t = 10)]
-    pub trials: usize,
-    /// Seed of the whole experiment.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+pub struct LearnerArgs {
     /// beta schedule: exp:<p>, linear:<k>, const:<b>, list:<b1>,<b2>,..., none.
     #[arg(long, default_value = "exp:0.5")]
     pub beta: String,
@@ -124,9 +110,6 @@ pub struct RunArgs {
     /// REGAL.C's stopping tolerance on sp(u_n+1 - u_n) (rescaled rewards): `ucrl` (1/sqrt(t)) or a number.
     #[arg(long, default_value = "ucrl")]
     pub epsilon: String,
-    /// Budget per teacher: `states` (|S|) or a number.
-    #[arg(long, default_value = "states")]
-    pub budget: String,
     /// Tie rule of the vote: lowest, first-teacher, random:<seed>.
     #[arg(long, default_value = "lowest")]
     pub tie: String,
@@ -139,6 +122,32 @@ pub struct RunArgs {
     /// When the mixing loop replans REGAL.C: iteration (Algorithm 3) or episodes (also on UCRL2's rule).
     #[arg(long, default_value = "iteration")]
     pub replan: String,
+}
+
+/// The options of `experiment run` (clap derives the command line from them).
+#[derive(clap::Args, Clone, Debug)]
+pub struct RunArgs {
+    /// Task: combination-lock[:n=..], grid-world[:map=..,p=..], block-dude, mdp:<file.json>.
+    #[arg(long)]
+    pub domain: String,
+    /// Teacher group: optimal:10, worst:10, random:10, or a mixture like optimal:3,worst:7.
+    #[arg(long, default_value = "optimal:10")]
+    pub teachers: String,
+    /// ours | regal | rlpa | reuse:<psi> | optimal | early | importance:<t> | mistake[:<t>].
+    #[arg(long, default_value = "ours")]
+    pub method: String,
+    /// Number of trials.
+    #[arg(long, default_value_t = 10)]
+    pub trials: usize,
+    /// Seed of the whole experiment.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// The learner's knobs.
+    #[command(flatten)]
+    pub learner: LearnerArgs,
+    /// Budget per teacher: `states` (|S|) or a number.
+    #[arg(long, default_value = "states")]
+    pub budget: String,
     /// online, or offline[:<max-steps>] (Algorithm 2 first).
     #[arg(long = "grand-teacher", default_value = "online")]
     pub grand_teacher: String,
@@ -266,11 +275,14 @@ impl Experiment {
         if args.jobs == 0 {
             return Err(invalid("jobs", "must be at least 1"));
         }
-        let beta: BetaSchedule = args.beta.parse()?;
-        let mix: MixMode = args.mix.parse()?;
-        let tie: TieRule =
-            args.tie.parse().map_err(|e: crate::grand_teacher::GrandTeacherError| invalid("tie", e.to_string()))?;
-        let rewards: RewardModel = args.rewards.parse()?;
+        let beta: BetaSchedule = args.learner.beta.parse()?;
+        let mix: MixMode = args.learner.mix.parse()?;
+        let tie: TieRule = args
+            .learner
+            .tie
+            .parse()
+            .map_err(|e: crate::grand_teacher::GrandTeacherError| invalid("tie", e.to_string()))?;
+        let rewards: RewardModel = args.learner.rewards.parse()?;
         let construction = match args.grand_teacher.as_str() {
             "online" => Construction::Online,
             "offline" => Construction::Offline { max_steps: 10_000_000 },
@@ -284,27 +296,27 @@ impl Experiment {
                 }
             },
         };
-        let epsilon = match args.epsilon.as_str() {
+        let epsilon = match args.learner.epsilon.as_str() {
             "ucrl" => None,
             e => Some(e.parse::<f64>().map_err(|_| invalid("epsilon", format!("{e:?}: expected ucrl or a number")))?),
         };
         let regal = RegalConfig {
             epsilon,
-            span_bound: args.span_bound,
-            delta: args.delta,
-            confidence_scale: args.confidence_scale,
+            span_bound: args.learner.span_bound,
+            delta: args.learner.delta,
+            confidence_scale: args.learner.confidence_scale,
             rewards,
             ..RegalConfig::default()
         };
         let mixing = MixingConfig {
-            iterations: args.iterations,
-            steps: args.steps,
+            iterations: args.learner.iterations,
+            steps: args.learner.steps,
             beta,
             mix,
             regal,
-            grand_teacher: GrandTeacherConfig { quorum: args.quorum, tie },
+            grand_teacher: GrandTeacherConfig { quorum: args.learner.quorum, tie },
             construction,
-            replan: args.replan.parse()?,
+            replan: args.learner.replan.parse()?,
             record_step_rewards: false,
         };
         mixing.validate()?;
@@ -513,7 +525,7 @@ mod tests {
     #[test]
     fn bad_options_name_the_option() {
         let mut a = RunArgs::for_domain("combination-lock");
-        a.beta = "exp:abc".into();
+        a.learner.beta = "exp:abc".into();
         let e = Experiment::from_args(&a).unwrap_err().to_string();
         assert!(e.contains("exp:abc") && e.contains("p \"abc\""), "{e}");
         let mut a = RunArgs::for_domain("combination-lock");
@@ -526,7 +538,7 @@ mod tests {
         a.grand_teacher = "offline:x".into();
         assert!(Experiment::from_args(&a).unwrap_err().to_string().starts_with("--grand-teacher:"));
         let mut a = RunArgs::for_domain("combination-lock");
-        a.delta = 2.0;
+        a.learner.delta = 2.0;
         assert!(Experiment::from_args(&a).unwrap_err().to_string().starts_with("delta:"));
         assert!(Experiment::from_args(&RunArgs::for_domain("chess")).is_err());
     }

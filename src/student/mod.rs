@@ -148,24 +148,11 @@ pub fn write_atomic(path: &Path, text: &str) -> Result<(), StudentError> {
 }
 
 /// The settings that must match for a checkpoint to be resumed (everything but the teachers'
-/// addresses and the output options).
+/// addresses and the output options; every learner knob, through its `Debug` form).
 fn run_key(args: &RunArgs) -> String {
     format!(
-        "domain={} method={} seed={} beta={} mix={} iterations={} steps={} delta={} span-bound={} confidence-scale={} tie={} quorum={} rewards={} grand-teacher={}",
-        args.domain,
-        args.method,
-        args.seed,
-        args.beta,
-        args.mix,
-        args.iterations,
-        args.steps,
-        args.delta,
-        args.span_bound,
-        args.confidence_scale,
-        args.tie,
-        args.quorum,
-        args.rewards,
-        args.grand_teacher
+        "domain={} method={} seed={} grand-teacher={} {:?}",
+        args.domain, args.method, args.seed, args.grand_teacher, args.learner
     )
 }
 
