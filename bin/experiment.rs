@@ -476,7 +476,16 @@ fn domains_table(specs: &[String], as_json: bool) -> Result<()> {
     Ok(())
 }
 
-fn main() -> Result<()> {
+fn main() {
+    // `error: ...` with its causes, and no backtrace even under RUST_BACKTRACE=1: an input
+    // error is not a crash.
+    if let Err(e) = try_main() {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn try_main() -> Result<()> {
     let cli = Cli::parse();
     let command = cli.command.unwrap_or_else(|| Command::Demo(DemoArgs::default()));
     match command {

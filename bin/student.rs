@@ -238,7 +238,16 @@ async fn shutdown_signal() {
     let _ = ctrl_c.await;
 }
 
-fn main() -> Result<()> {
+fn main() {
+    // `error: ...` with its causes, and no backtrace even under RUST_BACKTRACE=1: an input
+    // error is not a crash.
+    if let Err(e) = try_main() {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn try_main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_env_filter(

@@ -75,6 +75,79 @@ pub fn paper_args(domain: &str, method: &str, teachers: &str, trials: usize, see
     a
 }
 
+/// The run counts, horizon and confidence shared by `experiment rho` and `experiment transfer`:
+/// learning runs of REGAL.C and of the mixing loop against rollouts of a fixed policy, all of T =
+/// iterations x steps, compared with empirical-Bernstein intervals.
+#[derive(clap::Args, Clone, Debug, serde::Serialize)]
+pub struct TrialOptions {
+    /// Learning runs of REGAL.C and of the mixing loop per setting.
+    #[arg(long, default_value_t = 10)]
+    pub trials: usize,
+    /// Rollouts of the fixed policy (the grand teacher, or the source policy) per setting.
+    #[arg(long, default_value_t = 100)]
+    pub rollouts: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Confidence parameter of each empirical-Bernstein interval.
+    #[arg(long, default_value_t = 0.05)]
+    pub delta: f64,
+    /// Iterations m (the horizon T is iterations x steps).
+    #[arg(long, default_value_t = 10)]
+    pub iterations: usize,
+    /// Steps per iteration.
+    #[arg(long, default_value_t = 200)]
+    pub steps: u64,
+    /// Trials in parallel (results do not depend on it).
+    #[arg(long, default_value_t = 1)]
+    pub jobs: usize,
+}
+
+impl TrialOptions {
+    /// Refuse settings that give no estimate; the error names the option.
+    pub fn check(&self) -> Result<(), EvalError> {
+        if self.trials == 0 {
+            return Err(invalid("trials", "must be at least 1"));
+        }
+        if self.rollouts == 0 {
+            return Err(invalid("rollouts", "must be at least 1"));
+        }
+        if !(self.delta > 0.0 && self.delta < 1.0) {
+            return Err(invalid("delta", format!("{} is not in (0, 1)", self.delta)));
+        }
+        Ok(())
+    }
+
+    /// The horizon T.
+    pub fn horizon(&self) -> u64 {
+        self.iterations as u64 * self.steps
+    }
+
+    /// The paper's settings for `domain`, `method` and `teachers` at this horizon and trial count.
+    pub fn experiment(&self, domain: &str, method: &str, teachers: &str) -> Result<Experiment, EvalError> {
+        let mut a = paper_args(domain, method, teachers, self.trials, self.seed);
+        a.learner.iterations = self.iterations;
+        a.learner.steps = self.steps;
+        a.jobs = self.jobs;
+        Ok(Experiment::from_args(&a)?)
+    }
+
+    /// The manifest's `config`: `settings` (an object) with these options added.
+    pub fn manifest_config(&self, mut settings: serde_json::Value) -> serde_json::Value {
+        if let (Some(map), serde_json::Value::Object(mine)) =
+            (settings.as_object_mut(), serde_json::to_value(self).expect("plain data"))
+        {
+            map.extend(mine);
+        }
+        settings
+    }
+
+    /// The seeds the manifest lists (one per trial or rollout, whichever is more).
+    pub fn seeds(&self) -> serde_json::Value {
+        manifest::trial_seeds(self.seed, self.trials.max(self.rollouts))
+    }
+}
+
 /// Mean and standard error over trials of `f` at every iteration (the shortest curve bounds it).
 pub fn per_iteration(curves: &[Vec<IterationRecord>], f: impl Fn(&IterationRecord) -> f64) -> Vec<(f64, f64)> {
     let n = curves.iter().map(Vec::len).min().unwrap_or(0);

@@ -18,8 +18,8 @@
 //! Outputs: `rho.csv`, `rho.md`, `rho.{svg,png}` (measured ratio and theory factor against rho, one
 //! panel per domain), `manifest.json`.
 
-use super::manifest::{trial_seeds, Manifest};
-use super::{invalid, paper_args, progress, write_file, EvalError};
+use super::manifest::Manifest;
+use super::{invalid, progress, write_file, EvalError, TrialOptions};
 use crate::experiment::{teachers, Experiment};
 use crate::grand_teacher::{majority_vote, TieRule};
 use crate::measures::{mean_and_se, regret_ratio, rollout_regrets, RatioEstimate};
@@ -39,27 +39,9 @@ pub struct RhoOptions {
     /// Teacher groups.
     #[arg(long = "teachers", default_values = ["optimal:10", "worst:10", "random:10"])]
     pub groups: Vec<String>,
-    /// Learning runs of REGAL.C and of the mixing loop per setting.
-    #[arg(long, default_value_t = 10)]
-    pub trials: usize,
-    /// Rollouts of the grand teacher per setting.
-    #[arg(long, default_value_t = 100)]
-    pub rollouts: usize,
-    /// Seed.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Confidence parameter of each empirical-Bernstein mean interval.
-    #[arg(long, default_value_t = 0.05)]
-    pub delta: f64,
-    /// Iterations m (the horizon is iterations x steps).
-    #[arg(long, default_value_t = 10)]
-    pub iterations: usize,
-    /// Steps per iteration.
-    #[arg(long, default_value_t = 200)]
-    pub steps: u64,
-    /// Trials in parallel.
-    #[arg(long, default_value_t = 1)]
-    pub jobs: usize,
+    /// Runs, horizon and confidence.
+    #[command(flatten)]
+    pub trial: TrialOptions,
     /// Output folder.
     #[arg(long, default_value = "results/rho")]
     pub out: PathBuf,
@@ -130,32 +112,22 @@ fn final_regrets(exp: &Experiment) -> Result<Vec<f64>, EvalError> {
 /// Run `experiment rho` and write its outputs; returns the rows.
 pub fn run(o: &RhoOptions, command: &str) -> Result<Vec<RhoRow>, EvalError> {
     let manifest = Manifest::start(command);
-    if o.rollouts == 0 {
-        return Err(invalid("rollouts", "must be at least 1"));
-    }
-    if !(o.delta > 0.0 && o.delta < 1.0) {
-        return Err(invalid("delta", format!("{} is not in (0, 1)", o.delta)));
-    }
-    let horizon = o.iterations as u64 * o.steps;
+    let t = &o.trial;
+    t.check()?;
+    let horizon = t.horizon();
     let bar = progress((o.domains.len() * o.groups.len()) as u64, !o.quiet, "settings");
     let mut rows = Vec::new();
     for d in &o.domains {
-        let mk = |method: &str, group: &str| -> Result<Experiment, EvalError> {
-            let mut a = paper_args(d, method, group, o.trials, o.seed);
-            a.learner.iterations = o.iterations;
-            a.learner.steps = o.steps;
-            a.jobs = o.jobs;
-            Ok(Experiment::from_args(&a)?)
-        };
+        let mk = |method: &str, group: &str| t.experiment(d, method, group);
         let regal = mk("regal", "optimal:1")?;
         let regal_regrets = final_regrets(&regal)?;
         for g in &o.groups {
             bar.set_message(format!("{d} {g}"));
             let ours = mk("ours", g)?;
             let r_max = regret_bound(&ours, horizon);
-            let mut gt_regrets = Vec::with_capacity(o.rollouts);
-            for j in 0..o.rollouts {
-                let seed = crate::seeding::trial_seed(o.seed, j as u64);
+            let mut gt_regrets = Vec::with_capacity(t.rollouts);
+            for j in 0..t.rollouts {
+                let seed = crate::seeding::trial_seed(t.seed, j as u64);
                 let policies = teachers::build_group(&ours.group, &ours.mdp, &ours.solution, seed)
                     .map_err(|e| invalid("teachers", e.to_string()))?;
                 let pi = grand_policy(&policies, ours.mdp.n_states());
@@ -163,7 +135,7 @@ pub fn run(o: &RhoOptions, command: &str) -> Result<Vec<RhoRow>, EvalError> {
                 let mut rng = crate::seeding::rng(seed, 77);
                 gt_regrets.extend(rollout_regrets(&ours.mdp, &w, ours.lambda_star(), horizon, 1, &mut rng));
             }
-            let rho = regret_ratio(&gt_regrets, &regal_regrets, o.delta, r_max);
+            let rho = regret_ratio(&gt_regrets, &regal_regrets, t.delta, r_max);
             let ours_regrets = final_regrets(&ours)?;
             let (mo, so) = mean_and_se(&ours_regrets);
             let (mr, sr) = mean_and_se(&regal_regrets);
@@ -186,12 +158,11 @@ pub fn run(o: &RhoOptions, command: &str) -> Result<Vec<RhoRow>, EvalError> {
     }
     bar.finish_and_clear();
     write_outputs(o, &rows)?;
-    let config = json!({
-        "command": "rho", "domains": o.domains, "teachers": o.groups, "trials": o.trials, "rollouts": o.rollouts,
-        "delta": o.delta, "iterations": o.iterations, "steps": o.steps, "jobs": o.jobs,
+    let config = t.manifest_config(json!({
+        "command": "rho", "domains": o.domains, "teachers": o.groups,
         "learning_settings": "paper defaults of experiment run (beta exp:0.5, delta 0.8, H 1000, budgets |S|)",
-    });
-    manifest.finish(&o.out.join("manifest.json"), config, trial_seeds(o.seed, o.trials.max(o.rollouts)))?;
+    }));
+    manifest.finish(&o.out.join("manifest.json"), config, t.seeds())?;
     Ok(rows)
 }
 

@@ -33,10 +33,9 @@
 //! Outputs: `transfer.json`, `transfer.md`, `curves.csv`, `average_reward.{csv,svg,png}`,
 //! `source_policy_on_target.json`, `manifest.json`.
 
-use super::manifest::{trial_seeds, Manifest};
-use super::{invalid, paper_args, per_iteration, series, write_file, EvalError};
+use super::manifest::Manifest;
+use super::{invalid, per_iteration, series, write_file, EvalError, TrialOptions};
 use crate::experiment::csv::to_csv;
-use crate::experiment::Experiment;
 use crate::measures::{bernstein_radius, empirical_sd, mean_and_se, regret_ratio, rollout_reward, RatioEstimate};
 use crate::plot::{self, Panel};
 use crate::policies::{Policy, PolicyKind};
@@ -65,27 +64,9 @@ pub struct TransferOptions {
     /// Action for target states without a source counterpart.
     #[arg(long = "default-action", default_value_t = 0)]
     pub default_action: usize,
-    /// Learning runs of REGAL.C and of the mixing loop.
-    #[arg(long, default_value_t = 10)]
-    pub trials: usize,
-    /// Rollouts of the source policy on each task.
-    #[arg(long, default_value_t = 100)]
-    pub rollouts: usize,
-    /// Seed.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Confidence parameter of each empirical-Bernstein interval.
-    #[arg(long, default_value_t = 0.05)]
-    pub delta: f64,
-    /// Iterations (T = iterations x steps).
-    #[arg(long, default_value_t = 10)]
-    pub iterations: usize,
-    /// Steps per iteration.
-    #[arg(long, default_value_t = 200)]
-    pub steps: u64,
-    /// Trials in parallel.
-    #[arg(long, default_value_t = 1)]
-    pub jobs: usize,
+    /// Runs, horizon and confidence.
+    #[command(flatten)]
+    pub trial: TrialOptions,
     /// Output folder.
     #[arg(long, default_value = "results/transfer")]
     pub out: PathBuf,
@@ -193,20 +174,13 @@ fn max_abs_reward(m: &crate::mdp::Mdp) -> f64 {
 /// Run the transfer test and write its outputs.
 pub fn run(o: &TransferOptions, command: &str) -> Result<TransferReport, EvalError> {
     let manifest = Manifest::start(command);
-    if o.rollouts == 0 || o.trials == 0 || o.teachers == 0 {
-        return Err(invalid("rollouts", "--rollouts, --trials and --teachers must be at least 1"));
+    let t = &o.trial;
+    t.check()?;
+    if o.teachers == 0 {
+        return Err(invalid("teachers", "must be at least 1"));
     }
-    if !(o.delta > 0.0 && o.delta < 1.0) {
-        return Err(invalid("delta", format!("{} is not in (0, 1)", o.delta)));
-    }
-    let horizon = o.iterations as u64 * o.steps;
-    let mk = |domain: &str, method: &str, teachers: &str| -> Result<Experiment, EvalError> {
-        let mut a = paper_args(domain, method, teachers, o.trials, o.seed);
-        a.learner.iterations = o.iterations;
-        a.learner.steps = o.steps;
-        a.jobs = o.jobs;
-        Ok(Experiment::from_args(&a)?)
-    };
+    let horizon = t.horizon();
+    let mk = |domain: &str, method: &str, teachers: &str| t.experiment(domain, method, teachers);
     let src = mk(&o.source, "optimal", "optimal:1").map_err(|e| invalid("source", e.to_string()))?;
     let tgt = mk(&o.target, "regal", "optimal:1").map_err(|e| invalid("target", e.to_string()))?;
     let kind: PolicyKind =
@@ -221,21 +195,21 @@ pub fn run(o: &TransferOptions, command: &str) -> Result<TransferReport, EvalErr
 
     let ws = deterministic_weights(&src.mdp, &pi_s.actions).map_err(solver_err)?;
     let wt = deterministic_weights(&tgt.mdp, &on_target.actions).map_err(solver_err)?;
-    let mut rs = Vec::with_capacity(o.rollouts);
-    let mut rt = Vec::with_capacity(o.rollouts);
-    for j in 0..o.rollouts as u64 {
-        let seed = crate::seeding::trial_seed(o.seed, j);
+    let mut rs = Vec::with_capacity(t.rollouts);
+    let mut rt = Vec::with_capacity(t.rollouts);
+    for j in 0..t.rollouts as u64 {
+        let seed = crate::seeding::trial_seed(t.seed, j);
         rs.push(rollout_reward(&src.mdp, &ws, horizon, &mut crate::seeding::rng(seed, 78)));
         rt.push(rollout_reward(&tgt.mdp, &wt, horizon, &mut crate::seeding::rng(seed, 79)));
     }
     let r_max = horizon as f64 * max_abs_reward(&src.mdp).max(max_abs_reward(&tgt.mdp));
-    let (es, et) = (estimate(&rs, o.delta, r_max), estimate(&rt, o.delta, r_max));
+    let (es, et) = (estimate(&rs, t.delta, r_max), estimate(&rt, t.delta, r_max));
     let d = Estimate { mean: es.mean - et.mean, eps: es.eps + et.eps };
 
     let regal_curves = tgt.run_trials()?;
     let lt = tgt.lambda_star();
     let regal_returns: Vec<f64> = regal_curves.iter().map(|c| c.last().map_or(0.0, |r| r.cumulative_reward)).collect();
-    let er = estimate(&regal_returns, o.delta, r_max);
+    let er = estimate(&regal_returns, t.delta, r_max);
     let threshold = Estimate { mean: es.mean - er.mean, eps: es.eps + er.eps };
     let prediction = if d.mean - d.eps > threshold.mean + threshold.eps {
         "negative"
@@ -245,7 +219,7 @@ pub fn run(o: &TransferOptions, command: &str) -> Result<TransferReport, EvalErr
         "undetermined"
     };
     let regret_of = |xs: &[f64]| xs.iter().map(|r| lt * horizon as f64 - r).collect::<Vec<_>>();
-    let rho = regret_ratio(&regret_of(&rt), &regret_of(&regal_returns), o.delta, 2.0 * r_max);
+    let rho = regret_ratio(&regret_of(&rt), &regret_of(&regal_returns), t.delta, 2.0 * r_max);
 
     let teachers = format!("file:{}:{}", policy_file.display(), o.teachers);
     let ours = mk(&o.target, "ours", &teachers)?;
@@ -310,12 +284,11 @@ pub fn run(o: &TransferOptions, command: &str) -> Result<TransferReport, EvalErr
     plot::render(&o.out.join("average_reward"), "Transfer: source policy as teacher on the target", &[panel])?;
     write_file(&o.out.join("transfer.json"), &(serde_json::to_string_pretty(&report).expect("plain data") + "\n"))?;
     write_file(&o.out.join("transfer.md"), &markdown(&report))?;
-    let config = json!({
+    let config = t.manifest_config(json!({
         "command": "transfer", "source": o.source, "target": o.target, "policy": o.policy, "teachers": o.teachers,
-        "default_action": o.default_action, "trials": o.trials, "rollouts": o.rollouts, "delta": o.delta,
-        "iterations": o.iterations, "steps": o.steps, "jobs": o.jobs,
-    });
-    manifest.finish(&o.out.join("manifest.json"), config, trial_seeds(o.seed, o.trials.max(o.rollouts)))?;
+        "default_action": o.default_action,
+    }));
+    manifest.finish(&o.out.join("manifest.json"), config, t.seeds())?;
     Ok(report)
 }
 
