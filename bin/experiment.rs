@@ -9,7 +9,6 @@ use policy_advice::mdp::{json, Mdp};
 use policy_advice::policies::{Policy, PolicyKind};
 use policy_advice::solver::{evaluate_deterministic, solve, SolveOptions};
 use policy_advice::{out, outln};
-use std::io::Write;
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -402,11 +401,23 @@ struct SolverArgs {
     /// Aperiodicity transform weight tau in (0, 1].
     #[arg(long, default_value_t = 0.9)]
     tau: f64,
+    /// Partial evaluations of the greedy policy after each full sweep (0: plain RVI).
+    #[arg(long, default_value_t = SolveOptions::default().evaluation_steps)]
+    evaluation_steps: usize,
+    /// Exact evaluations of a stable greedy policy with a deterministic chain (0: none).
+    #[arg(long, default_value_t = SolveOptions::default().exact_evaluations)]
+    exact_evaluations: usize,
 }
 
 impl SolverArgs {
     fn options(&self) -> SolveOptions {
-        SolveOptions { tau: self.tau, epsilon: self.epsilon, ..SolveOptions::default() }
+        SolveOptions {
+            tau: self.tau,
+            epsilon: self.epsilon,
+            evaluation_steps: self.evaluation_steps,
+            exact_evaluations: self.exact_evaluations,
+            ..SolveOptions::default()
+        }
     }
 }
 
@@ -414,7 +425,7 @@ fn write_out(out: &Option<PathBuf>, text: &str) -> Result<()> {
     match out {
         Some(path) => std::fs::write(path, text).with_context(|| format!("writing {}", path.display())),
         None => {
-            std::io::stdout().write_all(text.as_bytes())?;
+            out!("{text}");
             Ok(())
         }
     }

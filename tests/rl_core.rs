@@ -139,3 +139,18 @@ fn policy_files_are_checked() {
     assert!("epsilon:2".parse::<PolicyKind>().is_err());
     assert_eq!("epsilon:0.25:3".parse::<PolicyKind>().unwrap().to_string(), "epsilon:0.25:3");
 }
+
+#[test]
+fn exact_evaluation_leaves_the_paper_domains_solutions_alone() {
+    // The teachers are built from Q*: the policy-iteration shortcut must not change them.
+    for spec in ["combination-lock", "grid-world", "block-dude"] {
+        let m = domains::load(spec).unwrap();
+        let fast = solve(&m, &opts()).unwrap();
+        let plain = solve(&m, &SolveOptions { exact_evaluations: 0, ..opts() }).unwrap();
+        assert_eq!(fast.policy, plain.policy, "{spec}");
+        assert!((fast.gain - plain.gain).abs() < 1e-9, "{spec}");
+        let worst = |q: &[f64], r: &[f64]| q.iter().zip(r).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        assert!(worst(&fast.q, &plain.q) < 1e-6, "{spec}: Q differs by {}", worst(&fast.q, &plain.q));
+        assert!(fast.sweeps <= plain.sweeps, "{spec}: {} vs {} sweeps", fast.sweeps, plain.sweeps);
+    }
+}

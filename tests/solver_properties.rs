@@ -71,12 +71,48 @@ fn dense_gain(m: &Mdp, weights: &[f64]) -> Vec<f64> {
     (0..n).map(|i| (0..n).map(|j| p[i][j] * r[j]).sum()).collect()
 }
 
+/// A random deterministic MDP (one successor per pair), communicating through action 0's cycle
+/// s -> s+1 (mod S): the case where the solver evaluates greedy policies exactly.
+fn deterministic_mdp(seed: u64, s_count: usize, a_count: usize) -> Mdp {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+    let mut b = MdpBuilder::new(format!("deterministic-{seed}"), s_count, a_count);
+    for s in 0..s_count {
+        for a in 0..rng.random_range(1..=a_count) {
+            let t = if a == 0 { (s + 1) % s_count } else { rng.random_range(0..s_count) };
+            b.transition(s, a, t, 1.0, None).unwrap();
+            // Few distinct rewards, so that ties and equal-gain cycles are common.
+            b.reward(s, a, f64::from(rng.random_range(-2i32..=2))).unwrap();
+        }
+    }
+    b.build().unwrap()
+}
+
 fn opts() -> SolveOptions {
     SolveOptions { epsilon: 1e-11, ..SolveOptions::default() }
 }
 
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(256))]
+
+    #[test]
+    fn exact_evaluation_changes_nothing_but_the_sweeps(seed in any::<u64>(), s in 1usize..40, a in 1usize..4) {
+        let m = deterministic_mdp(seed, s, a);
+        let fast = solve(&m, &opts()).unwrap();
+        let plain = solve(&m, &SolveOptions { exact_evaluations: 0, ..opts() }).unwrap();
+        prop_assert!((fast.gain - plain.gain).abs() < 1e-9, "{} vs {}", fast.gain, plain.gain);
+        prop_assert!(fast.sweeps <= plain.sweeps + 2, "{} vs {} sweeps", fast.sweeps, plain.sweeps);
+        let exact = evaluate(&m, &deterministic_weights(&m, &fast.policy).unwrap()).unwrap();
+        prop_assert!(exact.per_state.iter().all(|&g| (g - fast.gain).abs() < 1e-9), "{:?} vs {}", exact.per_state, fast.gain);
+        // Both biases solve the optimality equation max_a Q(s, a) = h(s) (several solutions exist
+        // when optimal cycles are separate, so the two need not be equal).
+        for sol in [&fast, &plain] {
+            for st in 0..m.n_states() {
+                let best = m.pairs(st).map(|p| sol.q[p]).fold(f64::NEG_INFINITY, f64::max);
+                prop_assert!((best - sol.bias[st]).abs() < 1e-7 * (1.0 + sol.span), "state {st}: {best} vs {}", sol.bias[st]);
+            }
+        }
+    }
 
     #[test]
     fn solver_gain_matches_its_greedy_policy(seed in any::<u64>(), s in 2usize..25, a in 1usize..4) {

@@ -2,8 +2,9 @@
 //!
 //! * [`solve`]: relative value iteration with the aperiodicity transform
 //!   P' = tau P + (1 - tau) I (accelerated by partial evaluations of the greedy policy between
-//!   full sweeps, i.e. modified policy iteration; the stopping rule is always checked on a full
-//!   sweep, so the result is what plain RVI gives), giving the optimal gain lambda*, the bias h*, its span sp(h*),
+//!   full sweeps, i.e. modified policy iteration, and by exact evaluation of a stable greedy
+//!   policy whose chain is deterministic, i.e. policy iteration; the stopping rule is always
+//!   checked on a full sweep, so the result is what plain RVI gives), giving the optimal gain lambda*, the bias h*, its span sp(h*),
 //!   Q*(s,a) = r(s,a) + sum P(s'|s,a) h*(s') - lambda*, and the greedy policy. One sweep costs
 //!   O(nnz). The transform leaves the gain unchanged and scales the bias by 1/tau.
 //! * [`evaluate`]: the exact gain of a fixed (deterministic or stochastic) policy, per state,
@@ -33,11 +34,15 @@ pub struct SolveOptions {
     /// Partial evaluation sweeps of the greedy policy after each full sweep (modified policy
     /// iteration; 0 is plain relative value iteration). Each costs about 1/|A| of a full sweep.
     pub evaluation_steps: usize,
+    /// Exact evaluations of a stable greedy policy with a deterministic chain (policy
+    /// iteration's evaluation step, O(|S|) each) allowed per solve; 0 turns them off. Either
+    /// way convergence is declared only on a full sweep.
+    pub exact_evaluations: usize,
 }
 
 impl Default for SolveOptions {
     fn default() -> Self {
-        SolveOptions { tau: 0.9, epsilon: 1e-10, max_sweeps: 1_000_000, evaluation_steps: 8 }
+        SolveOptions { tau: 0.9, epsilon: 1e-10, max_sweeps: 1_000_000, evaluation_steps: 8, exact_evaluations: 64 }
     }
 }
 
@@ -89,6 +94,7 @@ pub fn sweep(m: &Mdp, tau: f64, u: &[f64], out: &mut [f64], choice: &mut [usize]
     let mut t = 0;
     for s in 0..n {
         let mut best = f64::NEG_INFINITY;
+        let mut best_pair = p;
         let pair_end = m.state_pairs[s + 1];
         while p < pair_end {
             let t_end = m.pair_trans[p + 1];
@@ -100,12 +106,13 @@ pub fn sweep(m: &Mdp, tau: f64, u: &[f64], out: &mut [f64], choice: &mut [usize]
                 t += 1;
             }
             let v = m.pair_reward[p] + tau * acc;
-            if v > best {
-                best = v;
-                choice[s] = p;
-            }
+            // Branch-free selection: which action wins is unpredictable early on.
+            let better = v > best;
+            best = if better { v } else { best };
+            best_pair = if better { p } else { best_pair };
             p += 1;
         }
+        choice[s] = best_pair;
         let new = best + (1.0 - tau) * u[s];
         let d = new - u[s];
         lo = lo.min(d);
@@ -120,6 +127,71 @@ fn policy_sweep(m: &Mdp, tau: f64, choice: &[usize], u: &[f64], out: &mut [f64])
     for (s, &p) in choice.iter().enumerate() {
         out[s] = m.pair_reward[p] + tau * m.expect(p, u) + (1.0 - tau) * u[s];
     }
+}
+
+/// The exact bias of the policy `choice` when each of its pairs has a single successor (a
+/// deterministic chain: Block Dude, the combination lock) and its gain is the same in every
+/// state; `None` otherwise. O(|S|): every state's path leads into a cycle, whose mean reward is
+/// the gain; h(s) = r(s) - g + h(next(s)), with h = 0 at one state of each cycle. This is the
+/// evaluation step of policy iteration, exact where value iteration is slowest (a long
+/// deterministic cycle contracts by only ~cos(pi / length) per transformed sweep).
+fn deterministic_bias(m: &Mdp, choice: &[usize]) -> Option<Vec<f64>> {
+    const NEW: u8 = 0;
+    const ON_PATH: u8 = 1;
+    const DONE: u8 = 2;
+    let n = m.n_states();
+    let mut succ = Vec::with_capacity(n);
+    for &p in choice {
+        let r = m.transition_range(p);
+        if r.len() != 1 {
+            return None;
+        }
+        succ.push(m.next[r.start] as usize);
+    }
+    let reward = |s: usize| m.pair_reward[choice[s]];
+    let (lo, hi) = m.reward_range();
+    let tolerance = 1e-12 * (1.0 + lo.abs().max(hi.abs()));
+    let mut state = vec![NEW; n];
+    let mut h = vec![0.0; n];
+    let mut gain: Option<f64> = None;
+    let mut path = Vec::new();
+    for root in 0..n {
+        if state[root] != NEW {
+            continue;
+        }
+        path.clear();
+        let mut s = root;
+        while state[s] == NEW {
+            state[s] = ON_PATH;
+            path.push(s);
+            s = succ[s];
+        }
+        let mut tail = path.len();
+        if state[s] == ON_PATH {
+            // A new cycle: from s around to the end of the path.
+            let start = path.iter().rposition(|&x| x == s).expect("s is on the path");
+            let cycle = &path[start..];
+            let g = cycle.iter().map(|&c| reward(c)).sum::<f64>() / cycle.len() as f64;
+            match gain {
+                None => gain = Some(g),
+                Some(g0) if (g - g0).abs() > tolerance => return None,
+                Some(_) => {}
+            }
+            h[s] = 0.0;
+            for &c in cycle[1..].iter().rev() {
+                h[c] = reward(c) - g + h[succ[c]];
+            }
+            tail = start;
+        }
+        let g = gain.expect("a path ends in a cycle");
+        for &x in path[..tail].iter().rev() {
+            h[x] = reward(x) - g + h[succ[x]];
+        }
+        for &x in &path {
+            state[x] = DONE;
+        }
+    }
+    Some(h)
 }
 
 /// Full sweeps without progress after which the solver stops partial evaluations.
@@ -146,6 +218,10 @@ pub fn solve(m: &Mdp, opts: &SolveOptions) -> Result<Solution, SolverError> {
     let mut sweeps = 0;
     let mut evaluation_steps = opts.evaluation_steps;
     let (mut best_span, mut stalled) = (f64::INFINITY, 0);
+    // Policy-iteration shortcut: once the greedy policy holds for two sweeps, evaluate it exactly
+    // if its chain is deterministic and take its bias as the next iterate. If the policy is
+    // optimal the next full sweep meets the stopping rule; if not, that sweep improves on it.
+    let (mut previous, mut evaluated, mut evaluations) = (Vec::new(), Vec::new(), 0);
     let gain = loop {
         let (lo, hi) = sweep(m, opts.tau, &u, &mut next, &mut choice);
         sweeps += 1;
@@ -156,6 +232,17 @@ pub fn solve(m: &Mdp, opts: &SolveOptions) -> Result<Solution, SolverError> {
         if sweeps >= opts.max_sweeps {
             return Err(SolverError::NotConverged { sweeps, span: hi - lo });
         }
+        if evaluations < opts.exact_evaluations && choice == previous && choice != evaluated {
+            evaluated.clone_from(&choice);
+            evaluations += 1;
+            if let Some(h) = deterministic_bias(m, &choice) {
+                // In the transformed problem the bias is h / tau.
+                let scaled: Vec<f64> = h.iter().map(|x| x / opts.tau).collect();
+                normalise(&mut u, &scaled, reference);
+                continue;
+            }
+        }
+        previous.clone_from(&choice);
         // Modified policy iteration: cheap partial evaluations of the current greedy policy.
         // Only the full sweeps above decide convergence, so the answer is as exact as plain RVI.
         // Plain RVI never increases sp(Lu - u); if the accelerated scheme stops decreasing it for
