@@ -332,6 +332,12 @@ mod tests {
     }
 
     proptest! {
+        // A fixed seed: the same cases on every run (the suite must be deterministic).
+        #![proptest_config(ProptestConfig {
+            rng_seed: proptest::test_runner::RngSeed::Fixed(0x5eed_0002),
+            ..ProptestConfig::default()
+        })]
+
         /// The allocation-free value agrees with the (separately implemented) distribution, the
         /// distribution is in the ball and the simplex, and it beats (or, pessimistically,
         /// undercuts) other members of the ball. Small supports use the selection path.
