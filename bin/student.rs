@@ -106,7 +106,7 @@ struct RunCommand {
     /// Per-round deadline in milliseconds: replies after it do not vote.
     #[arg(long, default_value_t = 500)]
     deadline_ms: u64,
-    /// Retries of a query that failed with UNAVAILABLE, within the round.
+    /// Retries of a query that failed in transport (UNAVAILABLE, a dropped connection), within the round.
     #[arg(long, default_value_t = 3)]
     retries: u32,
     /// Wait for every reply (up to the deadline) even when the vote is already decided.

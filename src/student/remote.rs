@@ -62,7 +62,7 @@ pub struct RemoteOptions {
     pub tls: Option<ClientTls>,
     /// Per-round deadline: replies after it do not vote.
     pub deadline: Duration,
-    /// Retries of a query that failed with UNAVAILABLE (or a transport error) within a round.
+    /// Retries of a query that failed in transport (UNAVAILABLE, a dropped connection) within a round.
     pub retries: u32,
     /// First retry delay; doubles with every retry.
     pub backoff: Duration,
