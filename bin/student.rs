@@ -166,9 +166,6 @@ impl RunCommand {
         let discovery = match &self.teachers_dns {
             Some(spec) => {
                 let mut d = Discovery::parse(spec, tls.is_some())?;
-                if self.dns_interval_ms < 10 {
-                    bail!("--dns-interval-ms {}: at least 10", self.dns_interval_ms);
-                }
                 if self.max_teachers == 0 {
                     bail!("--max-teachers: at least 1");
                 }

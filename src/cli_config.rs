@@ -63,7 +63,9 @@ pub fn args_from_file(path: &Path, command: &clap::Command) -> Result<Vec<OsStri
 }
 
 /// The command line with a `--config <file>` (or `--config=<file>`) expanded: the file's flags
-/// are inserted right after the subcommand words, before the flags given on the command line.
+/// are inserted right after the subcommand words, before the flags given on the command line,
+/// leaving out every key the command line also gives (so that a repeatable flag such as
+/// `--teacher` on the command line replaces the file's list instead of adding to it).
 /// `subcommand_words` is how many leading arguments (program name included) precede the flags.
 pub fn expand(
     argv: Vec<OsString>,
@@ -84,8 +86,15 @@ pub fn expand(
         }
     }
     let Some(path) = path else { return Ok(argv) };
+    let key = |a: &OsString| -> Option<String> {
+        let s = a.to_string_lossy();
+        s.strip_prefix("--").map(|k| k.split('=').next().unwrap_or_default().to_string())
+    };
+    let given: std::collections::HashSet<String> = rest.iter().filter_map(key).collect();
     let mut out: Vec<OsString> = argv.iter().take(subcommand_words).cloned().collect();
-    out.extend(args_from_file(Path::new(&path), command)?);
+    out.extend(
+        args_from_file(Path::new(&path), command)?.into_iter().filter(|a| key(a).is_none_or(|k| !given.contains(&k))),
+    );
     out.extend(rest);
     Ok(out)
 }
@@ -118,6 +127,10 @@ mod tests {
         assert_eq!(m.get_one::<String>("steps").unwrap(), "7", "the command line wins");
         assert!(m.get_flag("resume"));
         assert_eq!(m.get_many::<String>("teacher").unwrap().count(), 2);
+        // A repeatable flag on the command line replaces the file's list.
+        let argv: Vec<OsString> = ["t", "--config", path.to_str().unwrap(), "--teacher=c"].map(OsString::from).to_vec();
+        let m = command().try_get_matches_from(expand(argv, 1, &command()).unwrap()).unwrap();
+        assert_eq!(m.get_many::<String>("teacher").unwrap().collect::<Vec<_>>(), ["c"]);
         std::fs::write(&path, "stpes = 3\n").unwrap();
         let e = args_from_file(&path, &command()).unwrap_err().to_string();
         assert!(e.contains("unknown key `stpes`"), "{e}");

@@ -89,8 +89,6 @@ pub struct DemoReport {
     pub table: String,
     /// Files written.
     pub files: Vec<PathBuf>,
-    /// The teachers' addresses.
-    pub addresses: Vec<String>,
 }
 
 fn learner(o: &DemoOptions, method: &str) -> RunArgs {
@@ -123,6 +121,9 @@ fn stderr(curves: &[Vec<IterationRecord>], i: usize, f: impl Fn(&IterationRecord
 /// Run the demo: start the teachers, run the students, compare, write and plot.
 pub async fn run(o: DemoOptions) -> Result<DemoReport, DemoError> {
     let other = |e: &dyn std::fmt::Display| DemoError::Other(e.to_string());
+    if o.teachers == 0 || o.trials == 0 {
+        return Err(DemoError::Other("--teachers and --trials: at least 1".into()));
+    }
     let ledgers = o.out.join("ledgers");
     // A demo starts from fresh ledgers and student folders, so reruns give the same numbers.
     let _ = std::fs::remove_dir_all(&ledgers);
@@ -191,11 +192,14 @@ pub async fn run(o: DemoOptions) -> Result<DemoReport, DemoError> {
         let _ = tx.send(());
     }
     for (index, s) in servers.into_iter().enumerate() {
-        match s.await {
-            Ok(Ok(())) => {}
-            Ok(Err(e)) => return Err(DemoError::Teacher { index, message: e.to_string() }),
-            Err(e) => return Err(DemoError::Teacher { index, message: e.to_string() }),
-        }
+        let failed = match s.await {
+            Ok(Ok(())) => continue,
+            Ok(Err(e)) => e.to_string(),
+            Err(e) => e.to_string(),
+        };
+        // A student's error, if any, says more than the shutdown failure it may have caused.
+        result?;
+        return Err(DemoError::Teacher { index, message: failed });
     }
     result?;
 
@@ -270,5 +274,5 @@ pub async fn run(o: DemoOptions) -> Result<DemoReport, DemoError> {
     let table_path = o.out.join("table.txt");
     std::fs::write(&table_path, &table).map_err(|e| other(&e))?;
     files.push(table_path);
-    Ok(DemoReport { table, files, addresses })
+    Ok(DemoReport { table, files })
 }

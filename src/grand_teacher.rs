@@ -193,6 +193,9 @@ pub struct GrandTeacher {
     #[serde(default)]
     answered: std::collections::BTreeMap<usize, Vec<usize>>,
     rounds: u64,
+    /// Teacher queries sent: each round asks every teacher the advisor has at that time.
+    #[serde(default)]
+    queries: u64,
     rng: Pcg64,
 }
 
@@ -218,6 +221,7 @@ impl GrandTeacher {
             counters: vec![TeacherCounters::default(); n_teachers],
             answered: Default::default(),
             rounds: 0,
+            queries: 0,
             rng: seeding::rng(seeding::derive(seed, rule_seed), seeding::streams::TIES),
         })
     }
@@ -253,6 +257,7 @@ impl GrandTeacher {
     fn query(&mut self, mdp: &Mdp, state: usize, advisor: &mut dyn Advisor) {
         let replies = advisor.ask_all(state);
         self.rounds += 1;
+        self.queries += replies.len() as u64;
         // An advisor that discovers teachers while it runs appends slots (never removes one):
         // give the new teachers counters so that they can vote.
         if replies.len() > self.counters.len() {
@@ -352,9 +357,10 @@ impl GrandTeacher {
         self.rounds
     }
 
-    /// Number of individual teacher queries sent (rounds times teachers).
+    /// Number of individual teacher queries sent (each round asks every teacher the advisor
+    /// has at that time, so teachers discovered later count from their first round).
     pub fn queries(&self) -> u64 {
-        self.rounds * self.counters.len() as u64
+        self.queries
     }
 
     /// Budget units spent per teacher, as seen by the student (states each teacher answered).

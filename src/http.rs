@@ -67,9 +67,12 @@ async fn respond<R: Fn(&str) -> Option<Page>>(mut stream: tokio::net::TcpStream,
     let (method, path) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
     let path = path.split('?').next().unwrap_or("");
     let text = "text/plain; charset=utf-8";
-    let (status, content_type, body) = match (method, route(path)) {
-        ("GET", Some(page)) => ("200 OK", page.content_type, page.body),
-        ("GET", None) => ("404 Not Found", text, format!("not found: {path}\n")),
+    // The method first: a page (the whole metrics text) is only rendered for a GET.
+    let (status, content_type, body) = match method {
+        "GET" => match route(path) {
+            Some(page) => ("200 OK", page.content_type, page.body),
+            None => ("404 Not Found", text, format!("not found: {path}\n")),
+        },
         _ => ("405 Method Not Allowed", text, "only GET is supported\n".to_string()),
     };
     let response = format!(

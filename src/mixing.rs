@@ -459,7 +459,7 @@ impl MixingRun {
         }
         let i = st.completed + 1;
         // Rounds of an offline construction count in iteration 1's queries.
-        let rounds_before = grand.rounds();
+        let (rounds_before, queries_before) = (grand.rounds(), grand.queries());
         let uses_teachers = st.config.beta.uses_teachers() && n_teachers > 0;
         if i == 1 && uses_teachers {
             if let Construction::Offline { max_steps } = st.config.construction {
@@ -480,7 +480,7 @@ impl MixingRun {
         };
         let mut tally = Tally::new(i, beta, st.config.record_step_rewards);
         let mut s = st.state;
-        for _ in 0..st.config.steps {
+        for t in 0..st.config.steps {
             let advice = if beta > 0.0 { grand.consult(mdp, s, advisor) } else { None };
             let follow = match st.config.mix {
                 MixMode::PerStep => coin(&mut st.rng, beta),
@@ -494,7 +494,8 @@ impl MixingRun {
             st.learner.observe(pair, next, reward);
             tally.step(reward, advised);
             s = next;
-            if episodes && st.episodes.should_end(st.learner.counts(), pair) {
+            // On the iteration's last step the boundary replans anyway: no second plan.
+            if episodes && t + 1 < st.config.steps && st.episodes.should_end(st.learner.counts(), pair) {
                 st.learner.replan(mdp);
                 st.episodes.begin(st.learner.counts());
                 plans += 1;
@@ -505,7 +506,7 @@ impl MixingRun {
         st.cumulative_steps = rec.cumulative_steps;
         st.cumulative_reward = rec.cumulative_reward;
         rec.query_rounds = grand.rounds() - rounds_before;
-        rec.advice_queries = rec.query_rounds * advisor.n_teachers() as u64;
+        rec.advice_queries = grand.queries() - queries_before;
         rec.budget_spent = grand.budget_spent();
         rec.votes = grand.votes();
         rec.advised_states = grand.advised_states();

@@ -9,7 +9,7 @@ use policy_advice::domains::{self, combination_lock};
 use policy_advice::experiment::{self, Experiment, RunArgs};
 use policy_advice::grand_teacher::{GrandTeacherConfig, TieRule};
 use policy_advice::measures::IterationRecord;
-use policy_advice::mixing::{BetaSchedule, Construction, MixMode, MixingConfig, MixingRun};
+use policy_advice::mixing::{BetaSchedule, Construction, MixMode, MixingConfig, MixingRun, Replan};
 use policy_advice::policies::{Policy, PolicyKind};
 use policy_advice::regal::RegalConfig;
 use policy_advice::solver::{evaluate_deterministic, solve, SolveOptions};
@@ -190,6 +190,15 @@ fn worst_teachers_trap_rlpa_but_not_the_mixing_loop() {
 
 #[test]
 fn a_resumed_run_reproduces_the_uninterrupted_one() {
+    resumed_run_reproduces(Replan::Iteration);
+}
+
+#[test]
+fn a_resumed_run_reproduces_the_uninterrupted_one_with_episode_replanning() {
+    resumed_run_reproduces(Replan::Episodes);
+}
+
+fn resumed_run_reproduces(replan: Replan) {
     let m = Arc::new(domains::load("grid-world").unwrap());
     let sol = solve(&m, &SolveOptions::default()).unwrap();
     let mut policies = vec![Policy::build(&PolicyKind::Optimal, &m, &sol).unwrap(); 3];
@@ -202,6 +211,7 @@ fn a_resumed_run_reproduces_the_uninterrupted_one() {
         beta: BetaSchedule::Exp(0.7),
         grand_teacher: GrandTeacherConfig { quorum: 2, tie: TieRule::Random { seed: 5 } },
         regal: RegalConfig { confidence_scale: 0.1, ..RegalConfig::default() },
+        replan,
         ..MixingConfig::default()
     };
     // Budgets of 40 < |S| = 103: some states end up without advice.
@@ -231,6 +241,13 @@ fn a_resumed_run_reproduces_the_uninterrupted_one() {
     }
     let last = whole.records().last().unwrap();
     assert!(last.budget_spent.iter().all(|&b| b <= 40));
+    // Iteration 1 acts at random; later iterations plan once at their start, and more often
+    // only when UCRL2's rule also ends episodes.
+    let plans: Vec<u64> = whole.records().iter().map(|r| r.plans).collect();
+    match replan {
+        Replan::Iteration => assert!(plans[1..].iter().all(|&p| p == 1), "{plans:?}"),
+        Replan::Episodes => assert!(plans[1..].iter().any(|&p| p > 1), "{plans:?}"),
+    }
     // A checkpoint is refused on another task.
     let other = Arc::new(domains::load("grid-world:p=0.9").unwrap());
     assert!(MixingRun::from_json(other, &whole.to_json()).is_err());

@@ -465,11 +465,14 @@ fn writer_loop(
             }
         }
 
-        let started = std::time::Instant::now();
-        let committed = if new_records.is_empty() { Ok(()) } else { commit(&db, &new_records) };
-        if !new_records.is_empty() {
+        let committed = if new_records.is_empty() {
+            Ok(())
+        } else {
+            let started = std::time::Instant::now();
+            let r = commit(&db, &new_records);
             tracing::debug!(records = new_records.len(), jobs = jobs.len(), elapsed = ?started.elapsed(), "ledger commit");
-        }
+            r
+        };
         match committed {
             Ok(()) => {
                 if !new_records.is_empty() {

@@ -30,7 +30,7 @@ use crate::service::client::{connect, teacher_client, Client};
 use rand::Rng;
 use std::collections::{HashMap, HashSet};
 use std::fmt;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Duration;
 use tokio::time::Instant;
 
@@ -376,8 +376,6 @@ pub async fn soak(o: &SoakOptions) -> Result<SoakReport, LoadError> {
         )));
     }
     let students_dir = o.dir.join("students");
-    std::fs::create_dir_all(&students_dir).map_err(super::io(&students_dir))?;
-    let mut rng = seeding::rng(o.seed, 11);
     let mut teachers: Vec<TeacherSlot> = (0..o.teachers)
         .map(|i| TeacherSlot {
             port: 0,
@@ -387,6 +385,21 @@ pub async fn soak(o: &SoakOptions) -> Result<SoakReport, LoadError> {
             log: o.dir.join(format!("t{i}.log")),
         })
         .collect();
+    // A soak starts from nothing: a previous soak's ledgers and student folders in the same
+    // work folder would be resumed (student ids repeat) and spoil the checks. Only the soak's
+    // own files are removed, never the folder itself.
+    if students_dir.exists() {
+        std::fs::remove_dir_all(&students_dir).map_err(super::io(&students_dir))?;
+    }
+    for slot in &teachers {
+        for f in [&slot.ledger, &slot.log] {
+            if f.exists() {
+                std::fs::remove_file(f).map_err(super::io(f))?;
+            }
+        }
+    }
+    std::fs::create_dir_all(&students_dir).map_err(super::io(&students_dir))?;
+    let mut rng = seeding::rng(o.seed, 11);
     for slot in &mut teachers {
         start_teacher(o, slot).await?;
     }
@@ -608,12 +621,4 @@ pub async fn soak(o: &SoakOptions) -> Result<SoakReport, LoadError> {
     }
     let _ = tokio::task::spawn_blocking(move || ledgers.iter().for_each(Ledger::close)).await;
     Ok(report)
-}
-
-/// `dir` for a soak's files, made fresh.
-pub fn fresh_dir(dir: &Path) -> Result<(), LoadError> {
-    if dir.exists() {
-        std::fs::remove_dir_all(dir).map_err(super::io(dir))?;
-    }
-    std::fs::create_dir_all(dir).map_err(super::io(dir))
 }

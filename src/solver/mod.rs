@@ -142,11 +142,10 @@ fn deterministic_bias(m: &Mdp, choice: &[usize]) -> Option<Vec<f64>> {
     let n = m.n_states();
     let mut succ = Vec::with_capacity(n);
     for &p in choice {
-        let r = m.transition_range(p);
-        if r.len() != 1 {
-            return None;
+        match m.successors(p) {
+            &[next] => succ.push(next as usize),
+            _ => return None,
         }
-        succ.push(m.next[r.start] as usize);
     }
     let reward = |s: usize| m.pair_reward[choice[s]];
     let (lo, hi) = m.reward_range();
@@ -237,12 +236,15 @@ pub fn solve(m: &Mdp, opts: &SolveOptions) -> Result<Solution, SolverError> {
             evaluations += 1;
             if let Some(h) = deterministic_bias(m, &choice) {
                 // In the transformed problem the bias is h / tau.
-                let scaled: Vec<f64> = h.iter().map(|x| x / opts.tau).collect();
-                normalise(&mut u, &scaled, reference);
+                for (a, b) in u.iter_mut().zip(&h) {
+                    *a = (b - h[reference]) / opts.tau;
+                }
                 continue;
             }
         }
-        previous.clone_from(&choice);
+        if evaluations < opts.exact_evaluations {
+            previous.clone_from(&choice);
+        }
         // Modified policy iteration: cheap partial evaluations of the current greedy policy.
         // Only the full sweeps above decide convergence, so the answer is as exact as plain RVI.
         // Plain RVI never increases sp(Lu - u); if the accelerated scheme stops decreasing it for

@@ -379,12 +379,6 @@ impl RemoteAdvisor {
             return Err(RemoteError::NoTeachers);
         }
         crate::service::client::BearerToken::new(options.token.as_deref())?;
-        if let (Some(d), Some(tls)) = (&discovery, &mut options.tls) {
-            // Certificates name the service, not each resolved address.
-            if tls.domain.is_none() {
-                tls.domain = Some(d.host().to_string());
-            }
-        }
         let mut advisor = RemoteAdvisor {
             runtime: Handle::current(),
             options,
@@ -533,7 +527,13 @@ impl RemoteAdvisor {
     fn describe(&self, i: usize) -> impl std::future::Future<Output = Result<(Client, String), DescribeFailure>> {
         let addr = self.teachers[i].status.addr.clone();
         let existing = self.teachers[i].client.clone();
-        let tls = self.options.tls.clone();
+        let mut tls = self.options.tls.clone();
+        if let (true, Some(d), Some(tls)) = (self.teachers[i].status.discovered, &self.discovery, &mut tls) {
+            // A discovered teacher's certificate names the service, not its resolved address.
+            if tls.domain.is_none() {
+                tls.domain = Some(d.spec.host().to_string());
+            }
+        }
         let token = self.options.token.clone();
         let timeout = self.options.deadline;
         let (ours, our_task) = (self.fingerprint.clone(), self.task.clone());
@@ -648,8 +648,6 @@ impl RemoteAdvisor {
         }
     }
 
-    // The loop over teacher indices both mutates a teacher and borrows `self` to build its query.
-    #[allow(clippy::needless_range_loop)]
     async fn round(&mut self, state: usize) -> Vec<Reply> {
         self.poll_discovery();
         let now = Instant::now();

@@ -117,7 +117,6 @@ impl Pki {
 pub struct Binary {
     pub child: tokio::process::Child,
     pub addr: SocketAddr,
-    pub stderr: Option<tokio::process::ChildStderr>,
 }
 
 pub fn teacher_exe() -> &'static str {
@@ -156,10 +155,12 @@ pub async fn spawn_teacher(args: &[&str], envs: &[(&str, &str)]) -> Binary {
             }
         }
     };
-    // Keep reading stdout so the child never blocks on a full pipe.
+    // Keep reading stdout and stderr so the child never blocks on a full pipe.
     tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
-    let stderr = child.stderr.take();
-    Binary { child, addr, stderr }
+    if let Some(mut e) = child.stderr.take() {
+        tokio::spawn(async move { tokio::io::copy(&mut e, &mut tokio::io::sink()).await });
+    }
+    Binary { child, addr }
 }
 
 impl Binary {
