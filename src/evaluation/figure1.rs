@@ -229,6 +229,8 @@ pub fn run(o: &Figure1Options) -> Result<Figure1, EvalError> {
     let settings = o.settings();
     // Validate every setting before any work.
     let mut experiments = Vec::new();
+    // Every setting runs with the same learner settings; the manifest records them.
+    let mut used = None;
     for d in &o.domains {
         let mut row = Vec::new();
         for (method, group) in &settings {
@@ -237,6 +239,7 @@ pub fn run(o: &Figure1Options) -> Result<Figure1, EvalError> {
             a.learner.steps = steps;
             a.jobs = o.jobs;
             row.push(Experiment::from_args(&a)?);
+            used.get_or_insert(a);
         }
         experiments.push((d.clone(), row));
     }
@@ -288,11 +291,14 @@ pub fn run(o: &Figure1Options) -> Result<Figure1, EvalError> {
         "steps": steps,
         "trials": o.trials,
         "jobs": o.jobs,
-        "beta": "exp:0.5", "mix": "per-step", "delta": 0.8, "span_bound": 1000.0, "confidence_scale": 1.0,
-        "epsilon": "ucrl", "budget": "states", "tie": "lowest", "quorum": 1, "rewards": "known",
-        "grand_teacher": "online", "replan": "iteration",
+        "budget": used.as_ref().map(|a| a.budget.clone()),
+        "grand_teacher": used.as_ref().map(|a| a.grand_teacher.clone()),
         "run_seconds": run_seconds,
     });
+    let config = match &used {
+        Some(a) => super::with_fields(config, &a.learner),
+        None => config,
+    };
     let path = o.out.join("manifest.json");
     manifest.finish(&path, config, trial_seeds(o.seed, o.trials))?;
     fig.files.push(path);

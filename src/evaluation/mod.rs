@@ -133,19 +133,25 @@ impl TrialOptions {
     }
 
     /// The manifest's `config`: `settings` (an object) with these options added.
-    pub fn manifest_config(&self, mut settings: serde_json::Value) -> serde_json::Value {
-        if let (Some(map), serde_json::Value::Object(mine)) =
-            (settings.as_object_mut(), serde_json::to_value(self).expect("plain data"))
-        {
-            map.extend(mine);
-        }
-        settings
+    pub fn manifest_config(&self, settings: serde_json::Value) -> serde_json::Value {
+        with_fields(settings, self)
     }
 
     /// The seeds the manifest lists (one per trial or rollout, whichever is more).
     pub fn seeds(&self) -> serde_json::Value {
         manifest::trial_seeds(self.seed, self.trials.max(self.rollouts))
     }
+}
+
+/// `object` (a JSON object) with the fields of `extra` added: how a manifest's `config` gets
+/// the options a command actually used.
+pub fn with_fields(mut object: serde_json::Value, extra: &impl serde::Serialize) -> serde_json::Value {
+    if let (Some(map), serde_json::Value::Object(fields)) =
+        (object.as_object_mut(), serde_json::to_value(extra).expect("plain data"))
+    {
+        map.extend(fields);
+    }
+    object
 }
 
 /// Mean and standard error over trials of `f` at every iteration (the shortest curve bounds it).

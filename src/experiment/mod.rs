@@ -84,7 +84,7 @@ fn invalid(field: &'static str, message: impl Into<String>) -> ExperimentError {
 
 /// The learner's knobs (the mixing loop, REGAL.C and the vote), shared by `experiment run` and
 /// `student run` so that both take the same flags with the same defaults.
-#[derive(clap::Args, Clone, Debug)]
+#[derive(clap::Args, Clone, Debug, serde::Serialize)]
 pub struct LearnerArgs {
     /// beta schedule: exp:<p>, linear:<k>, const:<b>, list:<b1>,<b2>,..., none.
     #[arg(long, default_value = "exp:0.5")]

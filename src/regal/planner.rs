@@ -79,8 +79,7 @@ struct Scratch {
     /// Internal span bound H / (r_max - r_min) / tau.
     span_bound: f64,
     prepared: bool,
-    /// The task whose reward range is cached, and that range (lowest reward, width).
-    bounds_task: String,
+    /// The task's reward range (lowest reward, width), set by `prepare`.
     bounds: (f64, f64),
 }
 
@@ -155,10 +154,8 @@ impl Planner {
     pub fn prepare(&mut self, mdp: &Mdp, counts: &Counts, config: &RegalConfig) {
         let sc = &mut self.scratch;
         let (n_s, n_a, t) = (mdp.n_states(), mdp.n_actions(), counts.total());
-        if sc.bounds_task != mdp.fingerprint() {
-            sc.bounds = reward_width(mdp);
-            sc.bounds_task = mdp.fingerprint().to_string();
-        }
+        // One pass over the pairs, no more than the pass over the counts below.
+        sc.bounds = reward_width(mdp);
         let (lo, width) = sc.bounds;
         sc.offsets.clear();
         sc.next.clear();
