@@ -3,10 +3,15 @@
 //! the data at each iteration boundary.
 //!
 //! * Iterations i = 1..m of T_i steps. In iteration i the student acts with
-//!   pi_i = beta_i * grand teacher + (1 - beta_i) * pi_hat_i, where pi_hat_1 is uniform random and
-//!   pi_hat_{i+1} is REGAL.C's policy on all the data of iterations 1..i (every step, advised or
-//!   not, updates the counts). The plan for iteration i is made at the start of iteration i, so a
-//!   checkpoint taken between iterations holds the data but no stale plan.
+//!   pi_i = beta_i * grand teacher + (1 - beta_i) * pi_hat_i, where pi_hat_{i+1} is REGAL.C's
+//!   policy on all the data of iterations 1..i (every step, advised or not, updates the counts).
+//!   The plan for iteration i is made at the start of iteration i, so a checkpoint taken between
+//!   iterations holds the data but no stale plan.
+//! * REGAL.C's ties ([`TieBreak`], docs/design.md §6): by default ([`TieBreak::Advice`]) the
+//!   student's own policy takes the grand teacher's cached action wherever it ties with the
+//!   optimistic choice, resolved at each step so that advice that arrives mid-iteration counts,
+//!   and pi_hat_1 is REGAL.C planned on no data. [`TieBreak::LeastTried`] is the earlier rule:
+//!   least-tried ties and a uniform random pi_hat_1.
 //! * [`MixMode::PerStep`] (default): at every step, with probability beta_i take the grand
 //!   teacher's action if it has one for this state, else the REGAL.C action.
 //!   [`MixMode::PerIteration`]: one draw per iteration decides, as in the paper's proof.
@@ -31,7 +36,7 @@ use crate::advisor::Advisor;
 use crate::grand_teacher::{GrandTeacher, GrandTeacherConfig, GrandTeacherError, OfflineReport};
 use crate::mdp::Mdp;
 use crate::measures::{IterationRecord, Tally};
-use crate::regal::{EpisodeRule, RegalConfig, RegalError, RegalLearner};
+use crate::regal::{EpisodeRule, RegalConfig, RegalError, RegalLearner, TieBreak};
 use crate::seeding;
 use rand::Rng;
 use rand_pcg::Pcg64;
@@ -281,6 +286,9 @@ pub struct MixingConfig {
     pub mix: MixMode,
     /// REGAL.C's settings (paper: delta = 0.8, H = 1000).
     pub regal: RegalConfig,
+    /// How REGAL.C's ties are broken (checkpoints without the field were run least-tried).
+    #[serde(default = "TieBreak::legacy")]
+    pub ties: TieBreak,
     /// Quorum and tie rule of the grand teacher.
     pub grand_teacher: GrandTeacherConfig,
     /// Online or offline construction of the grand teacher.
@@ -299,6 +307,7 @@ impl Default for MixingConfig {
             beta: BetaSchedule::Exp(0.5),
             mix: MixMode::PerStep,
             regal: RegalConfig::default(),
+            ties: TieBreak::Advice,
             grand_teacher: GrandTeacherConfig::default(),
             construction: Construction::Online,
             replan: Replan::Iteration,
@@ -467,12 +476,13 @@ impl MixingRun {
             }
         }
         let mut plans = 0;
-        if i >= 2 {
+        let advice_ties = st.config.ties == TieBreak::Advice;
+        if i >= 2 || advice_ties {
             st.learner.replan(mdp);
             st.episodes.begin(st.learner.counts());
             plans = 1;
         }
-        let episodes = st.config.replan == Replan::Episodes && i >= 2;
+        let episodes = st.config.replan == Replan::Episodes && plans > 0;
         let beta = if n_teachers > 0 { st.config.beta.beta(i) } else { 0.0 };
         let follow_iteration = match st.config.mix {
             MixMode::PerIteration => coin(&mut st.rng, beta),
@@ -486,9 +496,13 @@ impl MixingRun {
                 MixMode::PerStep => coin(&mut st.rng, beta),
                 MixMode::PerIteration => follow_iteration,
             };
-            let (pair, advised) = match advice.filter(|_| follow).and_then(|a| mdp.pair_of(s, a)) {
+            let advised_pair = advice.or_else(|| grand.advice(s)).and_then(|a| mdp.pair_of(s, a));
+            let (pair, advised) = match advised_pair.filter(|_| follow) {
                 Some(p) => (p, true),
-                None => (st.learner.act(mdp, s, &mut st.rng), false),
+                None => {
+                    let tie = advised_pair.filter(|_| advice_ties);
+                    (st.learner.act_advised(mdp, s, tie, &mut st.rng), false)
+                }
             };
             let (next, reward) = mdp.sample(pair, &mut st.rng);
             st.learner.observe(pair, next, reward);

@@ -33,7 +33,7 @@ use crate::mdp::Mdp;
 use crate::measures::{mean_and_se, IterationRecord};
 use crate::mixing::{BetaSchedule, Construction, MixMode, MixingConfig, MixingError, MixingRun};
 use crate::policies::PolicyError;
-use crate::regal::{RegalConfig, RegalError, RewardModel};
+use crate::regal::{RegalConfig, RegalError, RewardModel, TieBreak};
 use crate::seeding;
 use crate::solver::{solve, Solution, SolveOptions, SolverError};
 use std::fmt;
@@ -122,6 +122,11 @@ pub struct LearnerArgs {
     /// When the mixing loop replans REGAL.C: iteration (Algorithm 3) or episodes (also on UCRL2's rule).
     #[arg(long, default_value = "iteration")]
     pub replan: String,
+    /// How the mixing loop's REGAL.C breaks ties between equally optimistic actions: advice (the
+    /// grand teacher's action when it ties; pi_hat_1 planned on no data) or least-tried (the
+    /// earlier rule; pi_hat_1 uniform). REGAL.C alone always uses least-tried.
+    #[arg(long, value_enum, default_value_t = TieBreak::Advice)]
+    pub ties: TieBreak,
 }
 
 /// The options of `experiment run` (clap derives the command line from them).
@@ -314,6 +319,7 @@ impl Experiment {
             beta,
             mix,
             regal,
+            ties: args.learner.ties,
             grand_teacher: GrandTeacherConfig { quorum: args.learner.quorum, tie },
             construction,
             replan: args.learner.replan.parse()?,

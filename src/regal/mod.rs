@@ -17,9 +17,14 @@
 //!   the optimistic action with the pessimistic one (reward 0, the worst transition of the ball:
 //!   the augmented MDP of SCAL) with the weight that makes the mixture's value equal the threshold.
 //!   With H at least the span of the optimistic bias this is UCRL2's extended value iteration.
-//! * **Ties** between optimistic actions (common while every pair is still fully uncertain) go to
-//!   the pair tried least often, then to the lowest action id: the values are equal, and this
-//!   choice makes the plan explore untried pairs first instead of repeating one action id.
+//! * **Ties** between optimistic actions (the normal case while every pair is still fully
+//!   uncertain, radius >= 2) are kept in the plan: [`StochasticPolicy`] stores each state's tied
+//!   pairs, and the rule ([`TieBreak`]) is applied when acting, so that advice which arrives after
+//!   the plan was made still counts. [`TieBreak::Advice`] (the mixing loop's default) takes the
+//!   grand teacher's action when it is among the tied ones; otherwise, and always under
+//!   [`TieBreak::LeastTried`] (REGAL.C alone), the pair tried least often, then the lowest id.
+//!   Every tied action maximises the optimistic problem, so both rules are REGAL.C
+//!   (docs/design.md §6).
 //! * **Warm starts**: each call starts from the previous call's values.
 //! * **Episodes** ([`EpisodeRule`]): UCRL2's rule for REGAL.C alone, a new policy as soon as some
 //!   pair's count within the episode reaches its count at the episode's start (at least 1).
@@ -49,6 +54,35 @@ pub enum RegalError {
         /// What is wrong.
         message: String,
     },
+}
+
+/// How REGAL.C chooses among equally optimistic actions (docs/design.md §6).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum TieBreak {
+    /// The grand teacher's cached action when it is among the tied ones, else least-tried (the
+    /// mixing loop's default; pi_hat_1 is then REGAL.C planned on no data).
+    #[default]
+    Advice,
+    /// The pair tried least often, then the lowest action id (REGAL.C alone; the rule of earlier
+    /// releases, whose pi_hat_1 is uniform random).
+    LeastTried,
+}
+
+impl TieBreak {
+    /// The rule of checkpoints written before the rule was recorded.
+    pub fn legacy() -> Self {
+        TieBreak::LeastTried
+    }
+}
+
+impl fmt::Display for TieBreak {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            TieBreak::Advice => "advice",
+            TieBreak::LeastTried => "least-tried",
+        })
+    }
 }
 
 /// How the planner treats rewards.
@@ -223,18 +257,114 @@ impl Choice {
     }
 }
 
-/// A stationary policy that mixes at most two actions per state, as REGAL.C's planner returns.
+/// The pairs of each state whose optimistic value ties with the best (within the planner's
+/// tolerance), stored as compressed rows; only states with two or more tied pairs have a row.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Ties {
+    /// Per state (S + 1 entries, or none when no state has a tie): offsets into `pairs`.
+    offsets: Vec<u32>,
+    /// The tied pairs, by state, in increasing order.
+    pairs: Vec<u32>,
+}
+
+impl Ties {
+    /// Tie sets built state by state with [`Ties::push_state`].
+    pub fn with_states(n_states: usize) -> Self {
+        let mut offsets = Vec::with_capacity(n_states + 1);
+        offsets.push(0);
+        Ties { offsets, pairs: Vec::new() }
+    }
+
+    /// Close the row of the next state with `tied` (kept only when it holds two or more pairs).
+    pub fn push_state(&mut self, tied: &[usize]) {
+        if tied.len() > 1 {
+            self.pairs.extend(tied.iter().map(|&p| p as u32));
+        }
+        self.offsets.push(self.pairs.len() as u32);
+    }
+
+    /// Drop the rows when no state has a tie.
+    fn compact(mut self) -> Self {
+        if self.pairs.is_empty() {
+            self.offsets = Vec::new();
+        }
+        self
+    }
+
+    /// The tied pairs of state `s` (empty when the best pair is unique).
+    #[inline]
+    pub fn of(&self, s: usize) -> &[u32] {
+        match (self.offsets.get(s), self.offsets.get(s + 1)) {
+            (Some(&a), Some(&b)) => &self.pairs[a as usize..b as usize],
+            _ => &[],
+        }
+    }
+
+    /// Whether no state has a tie.
+    pub fn is_empty(&self) -> bool {
+        self.pairs.is_empty()
+    }
+
+    /// Whether the rows fit a task of `n_states` states and `n_pairs` pairs (for checkpoints).
+    pub fn fits(&self, n_states: usize, n_pairs: usize) -> bool {
+        if self.offsets.is_empty() {
+            return self.pairs.is_empty();
+        }
+        self.offsets.len() == n_states + 1
+            && self.offsets[0] == 0
+            && self.offsets.windows(2).all(|w| w[0] <= w[1])
+            && *self.offsets.last().unwrap_or(&0) as usize == self.pairs.len()
+            && self.pairs.iter().all(|&p| (p as usize) < n_pairs)
+    }
+}
+
+/// A stationary policy that mixes at most two actions per state, as REGAL.C's planner returns,
+/// with the tie sets behind its optimistic choices.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StochasticPolicy {
-    /// One choice per state.
+    /// One choice per state (ties broken least-tried, then lowest id).
     pub choices: Vec<Choice>,
+    /// The pairs that tie with each state's optimistic choice.
+    #[serde(default, skip_serializing_if = "Ties::is_empty")]
+    pub ties: Ties,
 }
 
 impl StochasticPolicy {
+    /// A policy with the tie sets `ties` (built by the planner).
+    pub fn with_ties(choices: Vec<Choice>, ties: Ties) -> Self {
+        StochasticPolicy { choices, ties: ties.compact() }
+    }
+
+    /// The choice in state `s` when the grand teacher advises pair `advised`: the advised pair
+    /// replaces the optimistic one when it ties with it (never when it is strictly worse).
+    #[inline]
+    pub fn choice(&self, s: usize, advised: Option<usize>) -> Choice {
+        let mut c = self.choices[s];
+        if let Some(q) = advised {
+            if q != c.optimistic && self.ties.of(s).binary_search(&(q as u32)).is_ok() {
+                if c.weight >= 1.0 {
+                    c.pessimistic = q;
+                }
+                c.optimistic = q;
+            }
+        }
+        c
+    }
+
     /// Draw the pair to take in state `s` (draws from `rng` only where the policy mixes).
     #[inline]
     pub fn sample<R: Rng + ?Sized>(&self, s: usize, rng: &mut R) -> usize {
-        let c = &self.choices[s];
+        Self::draw(&self.choices[s], rng)
+    }
+
+    /// Draw the pair to take in state `s` with the advised pair `advised` breaking ties.
+    #[inline]
+    pub fn sample_advised<R: Rng + ?Sized>(&self, s: usize, advised: Option<usize>, rng: &mut R) -> usize {
+        Self::draw(&self.choice(s, advised), rng)
+    }
+
+    #[inline]
+    fn draw<R: Rng + ?Sized>(c: &Choice, rng: &mut R) -> usize {
         if c.weight >= 1.0 || c.optimistic == c.pessimistic {
             c.optimistic
         } else if c.weight <= 0.0 || rng.random::<f64>() >= c.weight {
@@ -374,8 +504,16 @@ impl RegalLearner {
     /// The pair to take in state `s`: the current policy, or a uniformly random action.
     #[inline]
     pub fn act<R: Rng + ?Sized>(&self, mdp: &Mdp, s: usize, rng: &mut R) -> usize {
+        self.act_advised(mdp, s, None, rng)
+    }
+
+    /// The pair to take in state `s` when the grand teacher advises pair `advised`: the current
+    /// policy with the advice breaking its ties ([`TieBreak::Advice`]), or a uniformly random
+    /// action before the first plan.
+    #[inline]
+    pub fn act_advised<R: Rng + ?Sized>(&self, mdp: &Mdp, s: usize, advised: Option<usize>, rng: &mut R) -> usize {
         match &self.policy {
-            Some(pi) => pi.sample(s, rng),
+            Some(pi) => pi.sample_advised(s, advised, rng),
             None => uniform_pair(mdp, s, rng),
         }
     }

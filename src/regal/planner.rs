@@ -6,8 +6,8 @@ use super::{Counts, RegalConfig, RewardModel, StochasticPolicy};
 use crate::mdp::Mdp;
 use serde::{Deserialize, Serialize};
 
-/// Ties between optimistic action values within this relative tolerance go to the pair tried
-/// least often (then to the lowest action id).
+/// Optimistic action values within this relative tolerance of the best tie with it (the plan keeps
+/// the tie set; see [`super::TieBreak`]).
 const TIE_TOLERANCE: f64 = 1e-10;
 
 /// Summary of one planning call.
@@ -73,6 +73,9 @@ struct Scratch {
     count: Vec<u64>,
     /// Sweep vectors.
     lu: Vec<f64>,
+    /// One state's optimistic pair values and tied pairs (policy extraction).
+    values: Vec<f64>,
+    tied: Vec<usize>,
     order: Vec<u32>,
     rank: Vec<u32>,
     sort: Vec<u32>,
@@ -287,17 +290,31 @@ impl Planner {
         let (worst, best) = rank_states(u, &mut sc.order, &mut sc.rank);
         let mut choices = Vec::with_capacity(mdp.n_states());
         let (mut mixed, mut infeasible) = (Vec::new(), 0);
+        let mut ties = super::Ties::with_states(mdp.n_states());
         for s in 0..mdp.n_states() {
+            let pairs = mdp.pairs(s);
+            sc.values.clear();
+            for p in pairs.clone() {
+                let v = Self::pair_value(sc, u, tau, s, p, best, Direction::Optimistic);
+                sc.values.push(v);
+            }
+            // Least-tried among the ties, then the lowest id.
             let mut best_p = usize::MAX;
             let mut best_v = f64::NEG_INFINITY;
-            for p in mdp.pairs(s) {
-                let v = Self::pair_value(sc, u, tau, s, p, best, Direction::Optimistic);
+            for (p, &v) in pairs.clone().zip(&sc.values) {
                 let tol = TIE_TOLERANCE * (1.0 + v.abs().max(best_v.abs()));
                 if best_p == usize::MAX || v > best_v + tol || (v >= best_v - tol && sc.count[p] < sc.count[best_p]) {
                     best_p = p;
                     best_v = v;
                 }
             }
+            sc.tied.clear();
+            for (p, &v) in pairs.zip(&sc.values) {
+                if v >= best_v - TIE_TOLERANCE * (1.0 + v.abs().max(best_v.abs())) {
+                    sc.tied.push(p);
+                }
+            }
+            ties.push_state(&sc.tied);
             if best_v <= th {
                 choices.push(super::Choice::pure(best_p));
                 continue;
@@ -327,7 +344,7 @@ impl Planner {
                 weight,
             });
         }
-        (StochasticPolicy { choices }, mixed, infeasible)
+        (StochasticPolicy::with_ties(choices, ties), mixed, infeasible)
     }
 
     /// The confidence set of pair `p` as prepared by the last call: `P_hat`'s support and the L1
