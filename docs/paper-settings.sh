@@ -11,7 +11,7 @@ row() { # domain scale method teachers [replan]
   [ "$replan" = episodes ] && label="$3 (--replan episodes)"
   out=$("$exp" run --domain "$1" --confidence-scale "$2" --method "$3" --teachers "$4" --replan "$replan" \
     --trials 10 --seed 0 --jobs 2)
-  last=$(echo "$out" | tail -1)
+  last=$(echo "$out" | grep -v "^#" | tail -1)
   # columns: iter steps avg ± se regret ± se advised lambda*
   echo "| $1 | $2 | $label | $( [ "$3" = regal ] || [ "$3" = optimal ] && echo - || echo "$4") | $(echo "$last" | awk '{print $6" ± "$8}') | $(echo "$last" | awk '{print $3" ± "$5}') | $(echo "$last" | awk '{print $10}') |"
 }

@@ -125,13 +125,18 @@ fn figure1_writes_csvs_plots_and_manifest() {
     ] {
         assert!(dir.path().join(f).exists(), "{f} missing");
     }
-    // 2 domains x (2 ours + regal + optimal + 2 rlpa) settings x 2 trials x 3 iterations.
+    // 2 domains x (2 ours x 2 tie rules + regal + optimal + 2 rlpa) settings x 2 trials x 3 iterations.
     let curves = std::fs::read_to_string(dir.path().join("curves.csv")).unwrap();
-    assert_eq!(curves.lines().count(), 1 + 2 * 6 * 2 * 3);
-    assert_eq!(std::fs::read_to_string(dir.path().join("average_reward.csv")).unwrap().lines().count(), 1 + 2 * 6 * 3);
+    assert_eq!(curves.lines().count(), 1 + 2 * 8 * 2 * 3);
+    assert_eq!(std::fs::read_to_string(dir.path().join("average_reward.csv")).unwrap().lines().count(), 1 + 2 * 8 * 3);
+    assert!(curves.lines().any(|l| l.starts_with("combination-lock:n=10,ours,optimal:3,") && l.ends_with(",advice")));
+    assert!(curves.lines().any(|l| l.starts_with("combination-lock:n=10,ours,optimal:3,") && l.ends_with(",least-tried")));
+    assert!(fig.summary.contains("ours optimal:3 (least-tried ties)"));
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("manifest.json")).unwrap()).unwrap();
     assert_eq!(m["config"]["trials"], 2);
+    assert_eq!(m["config"]["settings"][0]["ties"], "advice");
+    assert_eq!(m["config"]["settings"][2]["ties"], "least-tried");
     assert_eq!(m["seeds"]["trial_seeds"].as_array().unwrap().len(), 2);
     assert!(m["git_revision"].is_string() && m["start"].is_string() && m["wall_seconds"].is_number());
     assert!(fig.summary.contains("REGAL.C") && fig.summary.contains("optimal policy"));

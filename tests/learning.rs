@@ -11,7 +11,7 @@ use policy_advice::grand_teacher::{GrandTeacherConfig, TieRule};
 use policy_advice::measures::IterationRecord;
 use policy_advice::mixing::{BetaSchedule, Construction, MixMode, MixingConfig, MixingRun, Replan};
 use policy_advice::policies::{Policy, PolicyKind};
-use policy_advice::regal::RegalConfig;
+use policy_advice::regal::{RegalConfig, TieBreak};
 use policy_advice::solver::{evaluate_deterministic, solve, SolveOptions};
 use std::sync::Arc;
 
@@ -131,24 +131,42 @@ fn offline_grand_teacher_is_built_before_the_first_step() {
     assert_eq!(second.query_rounds, 0);
 }
 
-/// The mixing loop with 10 optimal teachers has lower cumulative regret than REGAL.C alone, with
-/// the paper's settings (10 iterations of 200 steps, beta_i = 0.5^i, delta = 0.8, H = 1000,
-/// budgets |S|) over the paper's 10 trials, on each domain.
+/// Cumulative regret at the end (mean, standard error) and the final iteration's mean average
+/// reward of `method` with `teachers` on `domain` at the paper's settings (10 iterations of 200
+/// steps, beta_i = 0.5^i, delta = 0.8, H = 1000, budgets |S|, 10 trials, seed 0).
+fn paper_run(domain: &str, method: &str, teachers: &str, ties: TieBreak) -> (f64, f64, f64, f64) {
+    let mut args = RunArgs::for_domain(domain);
+    args.method = method.into();
+    args.teachers = teachers.into();
+    args.learner.ties = ties;
+    let exp = Experiment::from_args(&args).unwrap();
+    let curves = exp.run_trials().unwrap();
+    assert_eq!(curves.len(), 10);
+    let regrets: Vec<f64> = curves.iter().map(|c| c.last().unwrap().regret(exp.lambda_star())).collect();
+    let finals: Vec<f64> = curves.iter().map(|c| c.last().unwrap().average_reward).collect();
+    let (m, se) = policy_advice::measures::mean_and_se(&regrets);
+    let (f, _) = policy_advice::measures::mean_and_se(&finals);
+    (m, se, f, exp.lambda_star())
+}
+
+/// The paper's Figure 1 ordering at its settings, on every domain: with 10 optimal teachers and
+/// advice-consistent ties the student is as good as the optimal policy (regret within 3 standard
+/// errors, final reward within 0.05 of lambda*) and far better than REGAL.C alone; with the
+/// earlier least-tried ties it is only slightly better than REGAL.C; 10 worst teachers hurt.
 #[test]
-fn optimal_teachers_lower_the_regret_on_every_domain() {
+fn paper_settings_ordering_on_every_domain() {
     for domain in ["combination-lock", "grid-world", "block-dude"] {
-        let mut regrets = Vec::new();
-        for method in ["ours", "regal"] {
-            let mut args = RunArgs::for_domain(domain);
-            args.method = method.into();
-            let exp = Experiment::from_args(&args).unwrap();
-            let curves = exp.run_trials().unwrap();
-            assert_eq!(curves.len(), 10);
-            let mean: f64 =
-                curves.iter().map(|c| c.last().unwrap().regret(exp.lambda_star())).sum::<f64>() / curves.len() as f64;
-            regrets.push(mean);
-        }
-        assert!(regrets[0] < regrets[1], "{domain}: ours {} vs REGAL.C {}", regrets[0], regrets[1]);
+        let (ours, ours_se, ours_final, lambda) = paper_run(domain, "ours", "optimal:10", TieBreak::Advice);
+        let (opt, opt_se, _, _) = paper_run(domain, "optimal", "optimal:10", TieBreak::Advice);
+        let (regal, _, _, _) = paper_run(domain, "regal", "optimal:10", TieBreak::Advice);
+        let (legacy, _, _, _) = paper_run(domain, "ours", "optimal:10", TieBreak::LeastTried);
+        let (worst, _, _, _) = paper_run(domain, "ours", "worst:10", TieBreak::Advice);
+        let se = (ours_se * ours_se + opt_se * opt_se).sqrt();
+        assert!((ours - opt).abs() <= 3.0 * se, "{domain}: ours {ours} ± {ours_se} vs optimal policy {opt} ± {opt_se}");
+        assert!((ours_final - lambda).abs() <= 0.05, "{domain}: final {ours_final} vs lambda* {lambda}");
+        assert!(ours < 0.1 * regal, "{domain}: ours {ours} vs REGAL.C {regal}");
+        assert!(legacy < regal, "{domain}: least-tried ties {legacy} vs REGAL.C {regal}");
+        assert!(worst >= regal, "{domain}: worst teachers {worst} vs REGAL.C {regal}");
     }
 }
 
@@ -190,15 +208,20 @@ fn worst_teachers_trap_rlpa_but_not_the_mixing_loop() {
 
 #[test]
 fn a_resumed_run_reproduces_the_uninterrupted_one() {
-    resumed_run_reproduces(Replan::Iteration);
+    resumed_run_reproduces(Replan::Iteration, TieBreak::Advice);
+}
+
+#[test]
+fn a_resumed_run_reproduces_the_uninterrupted_one_with_least_tried_ties() {
+    resumed_run_reproduces(Replan::Iteration, TieBreak::LeastTried);
 }
 
 #[test]
 fn a_resumed_run_reproduces_the_uninterrupted_one_with_episode_replanning() {
-    resumed_run_reproduces(Replan::Episodes);
+    resumed_run_reproduces(Replan::Episodes, TieBreak::Advice);
 }
 
-fn resumed_run_reproduces(replan: Replan) {
+fn resumed_run_reproduces(replan: Replan, ties: TieBreak) {
     let m = Arc::new(domains::load("grid-world").unwrap());
     let sol = solve(&m, &SolveOptions::default()).unwrap();
     let mut policies = vec![Policy::build(&PolicyKind::Optimal, &m, &sol).unwrap(); 3];
@@ -212,6 +235,7 @@ fn resumed_run_reproduces(replan: Replan) {
         grand_teacher: GrandTeacherConfig { quorum: 2, tie: TieRule::Random { seed: 5 } },
         regal: RegalConfig { confidence_scale: 0.1, ..RegalConfig::default() },
         replan,
+        ties,
         ..MixingConfig::default()
     };
     // Budgets of 40 < |S| = 103: some states end up without advice.
@@ -241,9 +265,10 @@ fn resumed_run_reproduces(replan: Replan) {
     }
     let last = whole.records().last().unwrap();
     assert!(last.budget_spent.iter().all(|&b| b <= 40));
-    // Iteration 1 acts at random; later iterations plan once at their start, and more often
-    // only when UCRL2's rule also ends episodes.
+    // Every iteration plans once at its start (iteration 1 on no data; with least-tried ties it
+    // acts uniformly instead), and more often only when UCRL2's rule also ends episodes.
     let plans: Vec<u64> = whole.records().iter().map(|r| r.plans).collect();
+    assert_eq!(plans[0] > 0, ties == TieBreak::Advice, "{plans:?}");
     match replan {
         Replan::Iteration => assert!(plans[1..].iter().all(|&p| p == 1), "{plans:?}"),
         Replan::Episodes => assert!(plans[1..].iter().any(|&p| p > 1), "{plans:?}"),
@@ -271,8 +296,8 @@ fn identical_seeds_give_identical_csv() {
     assert_eq!(lines.len(), 1 + 3 * 4);
     assert!(lines[0].starts_with("domain,method,teachers,trial,iteration,steps,total_reward,average_reward"));
     assert!(lines[1].starts_with("combination-lock:n=10,ours,\"random:6,optimal:2\",0,1,200,"), "{}", lines[1]);
-    // budget_spent lists the 8 teachers.
-    assert_eq!(lines[4].rsplit(',').nth(1).unwrap().split(';').count(), 8, "{}", lines[4]);
+    // budget_spent (third from the end, before budget_spent_total and ties) lists the 8 teachers.
+    assert_eq!(lines[4].rsplit(',').nth(2).unwrap().split(';').count(), 8, "{}", lines[4]);
 }
 
 #[test]

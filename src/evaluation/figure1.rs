@@ -1,6 +1,8 @@
 //! `experiment figure1`: the paper's Figure 1. For each domain (combination lock, grid world,
-//! Block Dude): the mixing loop with 10 optimal, 10 worst and 10 random teachers; REGAL.C alone;
-//! the optimal policy; RLPA with each teacher group; averaged over trials with standard errors.
+//! Block Dude): the mixing loop with 10 optimal, 10 worst and 10 random teachers, under each of
+//! REGAL.C's tie rules (`--ties`, default both: advice-consistent, then least-tried); REGAL.C
+//! alone; the optimal policy; RLPA with each teacher group; averaged over trials with standard
+//! errors.
 //!
 //! * `--horizon paper` (default): 10 iterations of 200 steps, beta_i = 0.5^i, delta = 0.8,
 //!   H = 1000, budgets |S| (DESIGN §6).
@@ -32,6 +34,7 @@ use crate::experiment::{csv::to_csv, teachers, Experiment, Method};
 use crate::measures::IterationRecord;
 use crate::mixing::MixingRun;
 use crate::plot::{self, Panel};
+use crate::regal::TieBreak;
 use crate::service::{self, BudgetSpec, TeacherConfig};
 use crate::student::remote::{RemoteAdvisor, RemoteOptions};
 use serde_json::json;
@@ -83,6 +86,8 @@ pub struct Figure1Options {
     pub domains: Vec<String>,
     /// Teacher groups (default: the paper's three).
     pub groups: Vec<String>,
+    /// The tie rules the mixing loop runs under, one set of settings each (default: both).
+    pub ties: Vec<TieBreak>,
     /// Transport of the mixing loop's teachers.
     pub transport: Transport,
     /// Trials per setting.
@@ -110,6 +115,7 @@ impl Default for Figure1Options {
         Figure1Options {
             domains: DOMAINS.iter().map(|s| s.to_string()).collect(),
             groups: GROUPS.iter().map(|s| s.to_string()).collect(),
+            ties: vec![TieBreak::Advice, TieBreak::LeastTried],
             transport: Transport::Local,
             trials: 10,
             seed: 0,
@@ -136,12 +142,37 @@ impl Figure1Options {
     }
 
     /// The (method, teachers) settings of one domain, in the figure's order.
-    pub fn settings(&self) -> Vec<(String, String)> {
-        let mut v: Vec<(String, String)> = self.groups.iter().map(|g| ("ours".to_string(), g.clone())).collect();
-        v.push(("regal".into(), "optimal:10".into()));
-        v.push(("optimal".into(), "optimal:10".into()));
-        v.extend(self.groups.iter().map(|g| ("rlpa".to_string(), g.clone())));
+    pub fn settings(&self) -> Vec<Setting> {
+        let setting = |method: &str, group: &str, ties| Setting { method: method.into(), group: group.into(), ties };
+        let mut v: Vec<Setting> =
+            self.ties.iter().flat_map(|&t| self.groups.iter().map(move |g| setting("ours", g, t))).collect();
+        v.push(setting("regal", "optimal:10", TieBreak::LeastTried));
+        v.push(setting("optimal", "optimal:10", TieBreak::Advice));
+        v.extend(self.groups.iter().map(|g| setting("rlpa", g, TieBreak::Advice)));
         v
+    }
+}
+
+/// One curve of the figure: a method, its teacher group and the mixing loop's tie rule.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Setting {
+    /// `ours`, `regal`, `optimal` or `rlpa`.
+    pub method: String,
+    /// The teacher group.
+    pub group: String,
+    /// REGAL.C's tie rule in the mixing loop (REGAL.C alone always breaks ties least-tried).
+    pub ties: TieBreak,
+}
+
+impl Setting {
+    /// The label in tables and legends; the mixing loop's least-tried runs say so.
+    pub fn label(&self) -> String {
+        let label = setting_label(&self.method, &self.group);
+        if self.method == "ours" && self.ties == TieBreak::LeastTried {
+            format!("{label} (least-tried ties)")
+        } else {
+            label
+        }
     }
 }
 
@@ -178,6 +209,9 @@ pub struct Figure1Args {
     /// Teacher groups (default: the paper's three).
     #[arg(long = "teachers", default_values = GROUPS)]
     pub groups: Vec<String>,
+    /// REGAL.C's tie rules for the mixing loop, one set of settings each.
+    #[arg(long, value_enum, value_delimiter = ',', default_values = ["advice", "least-tried"])]
+    pub ties: Vec<TieBreak>,
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,
@@ -189,6 +223,7 @@ impl Figure1Args {
         Figure1Options {
             domains: self.domains.clone(),
             groups: self.groups.clone(),
+            ties: self.ties.clone(),
             transport: self.transport,
             trials: self.trials,
             seed: self.seed,
@@ -233,8 +268,9 @@ pub fn run(o: &Figure1Options) -> Result<Figure1, EvalError> {
     let mut used = None;
     for d in &o.domains {
         let mut row = Vec::new();
-        for (method, group) in &settings {
-            let mut a = paper_args(d, method, group, o.trials, o.seed);
+        for st in &settings {
+            let mut a = paper_args(d, &st.method, &st.group, o.trials, o.seed);
+            a.learner.ties = st.ties;
             a.learner.iterations = iterations;
             a.learner.steps = steps;
             a.jobs = o.jobs;
@@ -255,8 +291,8 @@ pub fn run(o: &Figure1Options) -> Result<Figure1, EvalError> {
     for (di, (d, row)) in experiments.into_iter().enumerate() {
         let mut results = Vec::new();
         for (si, exp) in row.into_iter().enumerate() {
-            let (method, group) = &settings[si];
-            bar.set_message(format!("{d}: {}", setting_label(method, group)));
+            let label = settings[si].label();
+            bar.set_message(format!("{d}: {label}"));
             let curves = match (&runtime, exp.method) {
                 (Some(rt), Method::Ours) => {
                     let dir = ledgers.join(format!("d{di}-s{si}"));
@@ -270,7 +306,7 @@ pub fn run(o: &Figure1Options) -> Result<Figure1, EvalError> {
                     c
                 }
             };
-            results.push(SettingResult { label: setting_label(method, group), experiment: exp, curves });
+            results.push(SettingResult { label, experiment: exp, curves });
         }
         domains.push((d, results));
     }
@@ -284,7 +320,10 @@ pub fn run(o: &Figure1Options) -> Result<Figure1, EvalError> {
         "command": "figure1",
         "domains": o.domains,
         "groups": o.groups,
-        "settings": settings.iter().map(|(m, g)| json!({"method": m, "teachers": g})).collect::<Vec<_>>(),
+        "settings": settings
+            .iter()
+            .map(|st| json!({"method": st.method, "teachers": st.group, "ties": st.ties}))
+            .collect::<Vec<_>>(),
         "transport": o.transport.to_string(),
         "horizon": o.horizon,
         "iterations": iterations,
@@ -482,11 +521,14 @@ fn write_outputs(o: &Figure1Options, fig: &mut Figure1, iterations: usize, steps
                     ma - lambda
                 );
             }
+            // Dashed: the references (optimal policy, RLPA) and the mixing loop's earlier tie rule.
+            let least_tried = e.method == Method::Ours && e.mixing.ties == TieBreak::LeastTried;
+            let dashed = e.method == Method::Optimal || e.method == Method::Rlpa || least_tried;
             let mut s = series(&r.label, &r.curves, |x| x.iteration as f64, |x| x.average_reward);
-            s.dashed = e.method == Method::Optimal || e.method == Method::Rlpa;
+            s.dashed = dashed;
             avg_panel.series.push(s);
             let mut s = series(&r.label, &r.curves, |x| x.cumulative_steps as f64, |x| x.regret(lambda));
-            s.dashed = e.method == Method::Optimal || e.method == Method::Rlpa;
+            s.dashed = dashed;
             reg_panel.series.push(s);
         }
         avg_panels.push(avg_panel);

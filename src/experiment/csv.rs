@@ -2,9 +2,10 @@
 //!
 //! Columns: `domain, method, teachers, trial, iteration, steps, total_reward, average_reward,
 //! cumulative_steps, cumulative_reward, cumulative_regret, lambda_star, beta, advised_steps,
-//! advice_queries, budget_spent, budget_spent_total`. `steps` is the iteration's own steps;
+//! advice_queries, budget_spent, budget_spent_total, ties`. `steps` is the iteration's own steps;
 //! `budget_spent` lists the units spent so far per teacher, separated by `;`, in configuration
-//! order (empty when the method has no teachers). Floats are written in Rust's shortest
+//! order (empty when the method has no teachers); `ties` is the tie rule of the method's REGAL.C
+//! (`advice` or `least-tried`; empty for methods without one). Floats are written in Rust's shortest
 //! round-trip form, so equal runs give byte-identical files. Fields containing a comma or a quote
 //! are quoted (RFC 4180).
 
@@ -13,7 +14,7 @@ use crate::measures::IterationRecord;
 use std::fmt::Write as _;
 
 /// The header line's columns.
-pub const COLUMNS: [&str; 17] = [
+pub const COLUMNS: [&str; 18] = [
     "domain",
     "method",
     "teachers",
@@ -31,6 +32,7 @@ pub const COLUMNS: [&str; 17] = [
     "advice_queries",
     "budget_spent",
     "budget_spent_total",
+    "ties",
 ];
 
 /// Quote a field if it needs it.
@@ -50,13 +52,14 @@ pub fn to_csv(exp: &Experiment, curves: &[Vec<IterationRecord>]) -> String {
     let lambda = exp.lambda_star();
     let (domain, method, teachers) =
         (field(exp.mdp.name()), field(&exp.method.to_string()), field(exp.teachers_label()));
+    let ties = exp.tie_rule().map(|t| t.to_string()).unwrap_or_default();
     for (trial, curve) in curves.iter().enumerate() {
         for r in curve {
             let spent: Vec<String> = r.budget_spent.iter().map(u64::to_string).collect();
             let total: u64 = r.budget_spent.iter().sum();
             let _ = writeln!(
                 out,
-                "{domain},{method},{teachers},{trial},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+                "{domain},{method},{teachers},{trial},{},{},{},{},{},{},{},{},{},{},{},{},{},{ties}",
                 r.iteration,
                 r.steps,
                 r.total_reward,

@@ -349,6 +349,16 @@ impl Experiment {
         })
     }
 
+    /// The tie rule of the method's REGAL.C: the mixing loop's (ours, reuse), least-tried for
+    /// REGAL.C alone and the advising baselines, none for methods that do not run REGAL.C.
+    pub fn tie_rule(&self) -> Option<TieBreak> {
+        match self.method {
+            Method::Ours | Method::Reuse(_) => Some(self.mixing.ties),
+            Method::Regal | Method::Advising(_) => Some(TieBreak::LeastTried),
+            Method::Rlpa | Method::Optimal => None,
+        }
+    }
+
     /// lambda*, the optimal gain.
     pub fn lambda_star(&self) -> f64 {
         self.solution.gain
@@ -510,6 +520,20 @@ pub fn table(exp: &Experiment, curves: &[Vec<IterationRecord>]) -> String {
             md,
             lambda
         );
+    }
+    if n_iter > 0 {
+        // The tail: the last tenth of the iterations (at least one), pooled per trial.
+        let k = n_iter.div_ceil(10);
+        let tail: Vec<f64> = curves
+            .iter()
+            .map(|c| {
+                let t = &c[n_iter - k..n_iter];
+                t.iter().map(|r| r.total_reward).sum::<f64>() / t.iter().map(|r| r.steps).sum::<u64>().max(1) as f64
+            })
+            .collect();
+        let (m, s) = mean_and_se(&tail);
+        let steps: u64 = curves[0][n_iter - k..n_iter].iter().map(|r| r.steps).sum();
+        let _ = writeln!(out, "# last {k} of {n_iter} iterations ({steps} steps): avg reward {m:.5} ± {s:.5}");
     }
     out
 }

@@ -219,3 +219,67 @@ fn bad_settings_name_the_field() {
     assert!(e.to_string().starts_with("span-bound:"), "{e}");
     assert!("guess".parse::<RewardModel>().unwrap_err().to_string().contains("rewards"));
 }
+
+/// Two states, three actions, every pair untried (radius >= 2): the optimistic values differ only
+/// by reward. State 0: actions 0 and 1 pay 0, action 2 pays 0.5 (strictly best). State 1: actions
+/// 0 and 1 pay 0 (tied best), action 2 pays -1 (strictly worse).
+fn tie_task() -> Mdp {
+    let mut b = MdpBuilder::new("ties", 2, 3);
+    for s in 0..2 {
+        for a in 0..3 {
+            let r = match (s, a) {
+                (0, 2) => 0.5,
+                (1, 2) => -1.0,
+                _ => 0.0,
+            };
+            b.transition(s, a, 1 - s, 1.0, None).unwrap();
+            b.reward(s, a, r).unwrap();
+        }
+    }
+    b.build().unwrap()
+}
+
+#[test]
+fn advice_breaks_ties_but_never_beats_a_strictly_better_action() {
+    let m = tie_task();
+    let pair = |s, a| m.pair_of(s, a).unwrap();
+    let config = RegalConfig { epsilon: Some(1e-10), ..RegalConfig::default() };
+    let plan = Planner::new().plan(&m, &Counts::new(&m), &config);
+    let pi = &plan.policy;
+    // State 0: action 2 is strictly better; no tie set, advice cannot override it.
+    assert!(pi.ties.of(0).is_empty());
+    for a in 0..3 {
+        assert_eq!(pi.choice(0, Some(pair(0, a))).optimistic, pair(0, 2), "advice {a}");
+    }
+    // State 1: actions 0 and 1 tie; without advice least-tried then lowest id; the advised action
+    // when it is one of them; never the strictly worse action 2.
+    assert_eq!(pi.ties.of(1), &[pair(1, 0) as u32, pair(1, 1) as u32]);
+    assert_eq!(pi.choice(1, None), Choice::pure(pair(1, 0)));
+    assert_eq!(pi.choice(1, Some(pair(1, 1))), Choice::pure(pair(1, 1)));
+    assert_eq!(pi.choice(1, Some(pair(1, 2))), Choice::pure(pair(1, 0)));
+    let mut rng = crate::seeding::rng(0, 0);
+    assert_eq!(pi.sample_advised(1, Some(pair(1, 1)), &mut rng), pair(1, 1));
+    // With data on action 0 of state 1 the least-tried rule prefers action 1; advice for action 0
+    // still wins the tie (the values are equal while every radius is >= 2).
+    let mut counts = Counts::new(&m);
+    counts.record(pair(1, 0), 0, 0.0);
+    let pi = Planner::new().plan(&m, &counts, &config).policy;
+    assert_eq!(pi.choice(1, None).optimistic, pair(1, 1));
+    assert_eq!(pi.choice(1, Some(pair(1, 0))).optimistic, pair(1, 0));
+}
+
+#[test]
+fn advice_replaces_only_the_optimistic_side_of_a_mixture() {
+    let mut pi = StochasticPolicy::with_ties(
+        vec![Choice { optimistic: 0, pessimistic: 2, weight: 0.25 }],
+        {
+            let mut t = Ties::with_states(1);
+            t.push_state(&[0, 1]);
+            t
+        },
+    );
+    assert_eq!(pi.choice(0, Some(1)), Choice { optimistic: 1, pessimistic: 2, weight: 0.25 });
+    assert!(pi.ties.fits(1, 3) && !pi.ties.fits(2, 3) && !pi.ties.fits(1, 1));
+    pi.ties = Ties::default();
+    assert_eq!(pi.choice(0, Some(1)).optimistic, 0);
+}
