@@ -40,7 +40,7 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Write a domain as a JSON MDP file (DESIGN.md §2 format).
+    /// Write a domain as a JSON MDP file (docs/design.md §2 format).
     Export {
         /// The domain spec.
         #[arg(long, value_name = "SPEC")]
@@ -339,6 +339,9 @@ struct DemoArgs {
     /// beta schedule.
     #[arg(long, default_value = "exp:0.5")]
     beta: String,
+    /// REGAL.C's tie rule in the students' mixing loop: advice or least-tried (the earlier rule).
+    #[arg(long, value_enum, default_value_t = policy_advice::regal::TieBreak::Advice)]
+    ties: policy_advice::regal::TieBreak,
     /// Output folder.
     #[arg(long, default_value = "demo-results")]
     out: PathBuf,
@@ -360,6 +363,7 @@ fn demo(args: DemoArgs) -> Result<()> {
         iterations: args.iterations,
         steps: args.steps,
         beta: args.beta,
+        ties: args.ties,
         out: args.out,
         progress: true,
     };

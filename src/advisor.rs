@@ -1,5 +1,5 @@
 //! The seam between the student and its teachers: the [`Advisor`] trait, and [`LocalAdvisor`],
-//! in-process teachers with DESIGN.md §4's budgets.
+//! in-process teachers with docs/design.md §4's budgets.
 //!
 //! The learning code (the grand teacher, the mixing loop) only ever talks to a `dyn Advisor`, so
 //! the gRPC client of the networked version implements this trait and nothing in the learner
@@ -7,7 +7,7 @@
 //! blocking thread, and a network implementation blocks inside [`Advisor::ask_all`] until its
 //! per-round deadline.
 //!
-//! Charging rule (DESIGN.md §4): the first query of a state costs one unit of the teacher's budget;
+//! Charging rule (docs/design.md §4): the first query of a state costs one unit of the teacher's budget;
 //! asking the same state again returns the same action and costs nothing; once the budget is spent
 //! the teacher answers [`Reply::Exhausted`] for every state it was not already charged for.
 
@@ -84,7 +84,7 @@ impl LocalTeacher {
         }
     }
 
-    /// Answer a query for `state`, charging per DESIGN.md §4.
+    /// Answer a query for `state`, charging per docs/design.md §4.
     pub fn ask(&mut self, state: usize) -> Reply {
         let Some(&action) = self.actions.get(state) else {
             return Reply::Unavailable(format!("state {state} is out of range ({} states)", self.actions.len()));

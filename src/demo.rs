@@ -59,6 +59,8 @@ pub struct DemoOptions {
     pub steps: u64,
     /// beta schedule.
     pub beta: String,
+    /// REGAL.C's tie rule in the students' mixing loop.
+    pub ties: crate::regal::TieBreak,
     /// Output folder.
     pub out: PathBuf,
     /// Progress bars.
@@ -76,6 +78,7 @@ impl Default for DemoOptions {
             iterations: 10,
             steps: 200,
             beta: "exp:0.5".into(),
+            ties: crate::regal::TieBreak::Advice,
             out: PathBuf::from("demo-results"),
             progress: true,
         }
@@ -98,6 +101,7 @@ fn learner(o: &DemoOptions, method: &str) -> RunArgs {
     args.trials = o.trials;
     args.seed = o.seed;
     args.learner.beta = o.beta.clone();
+    args.learner.ties = o.ties;
     args.learner.iterations = o.iterations;
     args.learner.steps = o.steps;
     args.quiet = true;
@@ -219,8 +223,8 @@ pub async fn run(o: DemoOptions) -> Result<DemoReport, DemoError> {
     let mut table = String::new();
     let _ = writeln!(
         table,
-        "{} with {} {} teachers over gRPC, mean of {} trials (± standard error); lambda* = {:.4}",
-        o.domain, o.teachers, o.policy, o.trials, lambda
+        "{} with {} {} teachers over gRPC ({} ties), mean of {} trials (± standard error); lambda* = {:.4}",
+        o.domain, o.teachers, o.policy, o.ties, o.trials, lambda
     );
     let _ = writeln!(
         table,

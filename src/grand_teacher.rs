@@ -1,4 +1,4 @@
-//! The grand teacher (paper Section 4.1, DESIGN.md §5): the majority vote of several teachers,
+//! The grand teacher (paper Section 4.1, docs/design.md §5): the majority vote of several teachers,
 //! built online (on the student's first visit to a state) or offline (Algorithm 2).
 //!
 //! * **Vote**: the action with the most votes among the teachers that answered. Ties go to the
@@ -9,7 +9,7 @@
 //!   it asks every teacher at once; teachers that failed, ran out of budget or answered an action
 //!   that is not available in the state do not vote. With at least `quorum` votes the voted action
 //!   is cached for good; below quorum the state gets no advice this time and is asked again on its
-//!   next visit. One refinement follows from DESIGN.md §4: when every reply of a round is final
+//!   next visit. One refinement follows from docs/design.md §4: when every reply of a round is final
 //!   (an action, which a re-ask repeats, or `Exhausted`, which stays so because spent budget never
 //!   returns) a re-ask cannot change the vote, so such a state is marked as having no advice and is
 //!   not asked again. Only rounds with an `Unavailable` reply are retried.
@@ -270,7 +270,7 @@ impl GrandTeacher {
         for (i, c) in self.counters.iter_mut().enumerate() {
             match replies.get(i) {
                 Some(Reply::Action { action, .. }) => {
-                    // A teacher spends one unit on its first answer for a state (DESIGN §4).
+                    // A teacher spends one unit on its first answer for a state (docs/design.md §4).
                     // Counting first answers, rather than the replies flagged `charged`, gives
                     // the ledger's count even when a charged reply was lost, and the same count
                     // after a student resumes from a checkpoint and re-asks for free.

@@ -1,4 +1,4 @@
-//! Measures of a learning run (DESIGN.md §8): per-step rewards, per-iteration average reward,
+//! Measures of a learning run (docs/design.md §8): per-step rewards, per-iteration average reward,
 //! cumulative regret against the optimal gain, and the regret ratio rho with its
 //! empirical-Bernstein confidence interval (Audibert, Munos & Szepesvári 2007).
 //!

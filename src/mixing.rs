@@ -1,4 +1,4 @@
-//! The paper's mixing loop (Algorithm 3, DESIGN.md §6): the student follows the grand teacher
+//! The paper's mixing loop (Algorithm 3, docs/design.md §6): the student follows the grand teacher
 //! with probability beta_i and its own REGAL.C policy otherwise, and replans REGAL.C from all
 //! the data at each iteration boundary.
 //!
@@ -16,7 +16,7 @@
 //!   teacher's action if it has one for this state, else the REGAL.C action.
 //!   [`MixMode::PerIteration`]: one draw per iteration decides, as in the paper's proof.
 //! * The grand teacher is built online: on a visit to a state it has not settled, and while
-//!   beta_i > 0, every teacher is asked (DESIGN.md §5), whether or not this step follows advice;
+//!   beta_i > 0, every teacher is asked (docs/design.md §5), whether or not this step follows advice;
 //!   or offline (Algorithm 2) before the first iteration, a random walk whose steps are reported
 //!   ([`MixingRun::offline_report`]) and are neither learned from nor counted in the curve.
 //! * [`Replan::Episodes`] (not the paper's, off by default) also replans inside an iteration

@@ -1,4 +1,4 @@
-//! Teacher policies (DESIGN.md §4): deterministic maps from states to actions, computed from
+//! Teacher policies (docs/design.md §4): deterministic maps from states to actions, computed from
 //! the task itself or read from a file.
 //!
 //! * `optimal`: greedy in Q* (ties within 1e-9: lowest action id);

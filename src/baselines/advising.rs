@@ -12,7 +12,7 @@
 //!
 //! Budget: as in Torrey & Taylor, each piece of advice given costs one unit (repeat states
 //! included), and nothing is charged when no advice is given. This differs on purpose from
-//! DESIGN.md §4's per-state charging of the multi-teacher service: under per-state charging a
+//! docs/design.md §4's per-state charging of the multi-teacher service: under per-state charging a
 //! budget of |S| would let "early advising" advise forever. Importance uses the task's Q* (the
 //! teacher's knowledge), whichever policy the teacher follows.
 

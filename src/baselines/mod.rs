@@ -1,4 +1,4 @@
-//! The baselines the paper compares against (DESIGN.md §7), each a run that produces the same
+//! The baselines the paper compares against (docs/design.md §7), each a run that produces the same
 //! per-iteration [`IterationRecord`]s as the mixing loop:
 //!
 //! * [`optimal::OptimalRun`]: the optimal policy, no learning (its average reward is lambda*);

@@ -1,6 +1,6 @@
 //! RLPA: reinforcement learning with policy advice (Azar, Lazaric & Brunskill, ECML 2013), a
 //! policy-selection learner over a set Pi of input policies (here the individual teachers'
-//! policies), as DESIGN.md §7 describes it. It only ever runs one of the input policies, so it
+//! policies), as docs/design.md §7 describes it. It only ever runs one of the input policies, so it
 //! can never do better than the best teacher.
 //!
 //! The algorithm as implemented:
@@ -21,7 +21,7 @@
 //!   largest lower index is dropped for the rest of the phase.
 //!
 //! Verification: the confidence term, the K/T bias term, the doubling trial length and the
-//! phase structure follow DESIGN.md §7's statement of the algorithm. The published paper was not
+//! phase structure follow docs/design.md §7's statement of the algorithm. The published paper was not
 //! available to check against here; in particular L_0 = 2, the exact form H_j = log2(L_j), and
 //! the reset of the statistics at each phase are our choices where that statement is silent.
 //! With identical input policies (`optimal:10`, `worst:10`) none of these constants matter: RLPA

@@ -1,4 +1,4 @@
-//! Block Dude, BURLAP level 1 (DESIGN.md §3.3), as a continuing task.
+//! Block Dude, BURLAP level 1 (docs/design.md §3.3), as a continuing task.
 //!
 //! The level is ASCII (top line is the highest y): `#` brick, `.` empty, `B` block, `E` exit,
 //! `<` / `>` the agent facing west / east. Five deterministic actions with BURLAP v2 semantics
@@ -64,7 +64,7 @@ pub struct Level {
     start: Config,
 }
 
-/// Counts that characterise a level (DESIGN.md §3.3 gives level 1's).
+/// Counts that characterise a level (docs/design.md §3.3 gives level 1's).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Analysis {
     /// Configurations reachable from the start in the episodic puzzle (exit included).

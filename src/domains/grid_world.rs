@@ -1,4 +1,4 @@
-//! Grid worlds, by default BURLAP's 11 x 11 four-rooms layout (DESIGN.md §3.2).
+//! Grid worlds, by default BURLAP's 11 x 11 four-rooms layout (docs/design.md §3.2).
 //!
 //! Maps are ASCII (`#` wall, `.` free, `S` start, `G` goal; the top line is the highest y;
 //! spaces between cells are ignored, `;` starts a comment line). Actions north, south, east,

@@ -5,7 +5,7 @@
 //! errors.
 //!
 //! * `--horizon paper` (default): 10 iterations of 200 steps, beta_i = 0.5^i, delta = 0.8,
-//!   H = 1000, budgets |S| (DESIGN §6).
+//!   H = 1000, budgets |S| (docs/design.md §6).
 //! * `--horizon long`: 20 iterations of 5,000 steps (100,000 steps; a fixed iteration length,
 //!   so the mixing loop replans REGAL.C 20 times, Algorithm 3; REGAL.C alone still replans on
 //!   UCRL2's doubling rule inside). `--iterations` / `--steps` override either horizon.

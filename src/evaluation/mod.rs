@@ -101,6 +101,9 @@ pub struct TrialOptions {
     /// Trials in parallel (results do not depend on it).
     #[arg(long, default_value_t = 1)]
     pub jobs: usize,
+    /// REGAL.C's tie rule in the mixing loop: advice or least-tried (see `experiment run --help`).
+    #[arg(long, value_enum, default_value_t = crate::regal::TieBreak::Advice)]
+    pub ties: crate::regal::TieBreak,
 }
 
 impl TrialOptions {
@@ -128,6 +131,7 @@ impl TrialOptions {
         let mut a = paper_args(domain, method, teachers, self.trials, self.seed);
         a.learner.iterations = self.iterations;
         a.learner.steps = self.steps;
+        a.learner.ties = self.ties;
         a.jobs = self.jobs;
         Ok(Experiment::from_args(&a)?)
     }

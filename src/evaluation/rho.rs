@@ -7,7 +7,7 @@
 //!   policies in every state. Rollout j uses the group drawn for trial j (random groups differ per
 //!   trial), `--rollouts` rollouts of T steps from the start state.
 //! * pi_2 = REGAL.C alone: `--trials` runs of T steps (the learning runs of `experiment run`).
-//! * rho with the empirical-Bernstein interval of DESIGN §8 ([`crate::measures::regret_ratio`]):
+//! * rho with the empirical-Bernstein interval of docs/design.md §8 ([`crate::measures::regret_ratio`]):
 //!   each mean regret gets eps = sigma sqrt(2 log(3/delta)/n) + 6 R_max log(3/delta)/n with R_max =
 //!   T max(|lambda* - r_min|, |lambda* - r_max|) (a bound on one run's |regret|), and the interval is
 //!   the range of ratios of the two mean intervals (probability >= 1 - 2 delta).
@@ -160,7 +160,7 @@ pub fn run(o: &RhoOptions, command: &str) -> Result<Vec<RhoRow>, EvalError> {
     write_outputs(o, &rows)?;
     let config = t.manifest_config(json!({
         "command": "rho", "domains": o.domains, "teachers": o.groups,
-        "learning_settings": "paper defaults of experiment run (beta exp:0.5, delta 0.8, H 1000, budgets |S|)",
+        "learning_settings": "paper defaults of experiment run (beta exp:0.5, delta 0.8, H 1000, budgets |S|; REGAL.C ties: see ties)",
     }));
     manifest.finish(&o.out.join("manifest.json"), config, t.seeds())?;
     Ok(rows)

@@ -190,7 +190,7 @@ pub fn run(o: &SweepOptions, command: &str) -> Result<PathBuf, EvalError> {
         "command": "sweep", "domains": o.domains, "teachers": o.teachers, "methods": o.methods, "betas": o.betas,
         "budgets": o.budgets, "seeds": o.seeds, "trials": o.trials, "iterations": o.iterations, "steps": o.steps,
         "shard": o.shard, "grid_points": points.len(), "points_in_shard": mine, "jobs": o.jobs,
-        "other_settings": "experiment run defaults (delta 0.8, H 1000, per-step mixing, lowest ties, quorum 1)",
+        "other_settings": "experiment run defaults (delta 0.8, H 1000, per-step mixing, lowest vote ties, quorum 1, advice-consistent REGAL.C ties: the ties column)",
         "output": path.display().to_string(),
     });
     let seeds = json!(points

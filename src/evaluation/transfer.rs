@@ -10,7 +10,7 @@
 //!   `--default-action` (0 = north on grid worlds; the lowest available action if that one is not
 //!   available). The counts of mapped and defaulted states are reported.
 //! * **d_t^s(pi_s) = R_s^{pi_s}(T) - R_t^{pi_s}(T)**, each return estimated from `--rollouts`
-//!   rollouts of T steps from the start state, with its empirical-Bernstein radius (DESIGN §8,
+//!   rollouts of T steps from the start state, with its empirical-Bernstein radius (docs/design.md §8,
 //!   [`crate::measures::bernstein_radius`], R_max = T max|r|); the radius of d is the sum of the two.
 //! * **The condition (our form of Eq. 18; the paper was not available here, so it is derived from
 //!   Definition 2).** Negative transfer means the source policy has a larger regret on the target

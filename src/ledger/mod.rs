@@ -1,5 +1,5 @@
 //! The teacher's budget ledger: one durable record per (student, state) charged, with the action
-//! that was given (DESIGN.md §4).
+//! that was given (docs/design.md §4).
 //!
 //! # Semantics
 //! * The first query of a (student, state) pair costs one unit of the student's budget and is

@@ -1,4 +1,4 @@
-//! The JSON MDP file format (DESIGN.md §2), import and export.
+//! The JSON MDP file format (docs/design.md §2), import and export.
 //!
 //! ```json
 //! {"name": "my-task", "states": 3, "actions": 2, "start": 0,

@@ -1,5 +1,5 @@
 //! REGAL.C (Bartlett & Tewari 2009; the paper's Algorithm 1), made tractable the way SCAL's ScOpt
-//! does it (Fruit, Pirotta, Lazaric & Ortner, ICML 2018), as DESIGN.md §6 specifies.
+//! does it (Fruit, Pirotta, Lazaric & Ortner, ICML 2018), as docs/design.md §6 specifies.
 //!
 //! * **Data** ([`Counts`]): N(s,a) and N(s,a,s'), stored sparsely (each pair keeps only the
 //!   successors it has seen), plus the sum of observed rewards. P_hat = N(s,a,s') / max(N(s,a), 1).

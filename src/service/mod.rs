@@ -1,4 +1,4 @@
-//! The teacher service (DESIGN.md §4 and §9): a gRPC server that answers "which action in state
+//! The teacher service (docs/design.md §4 and §9): a gRPC server that answers "which action in state
 //! s?" for one task and one policy, charging each student's budget in a durable [`Ledger`].
 //!
 //! * [`TeacherConfig`] says what to serve; [`Teacher::open`] builds the task, solves it, builds
