@@ -311,6 +311,11 @@ pub fn run(o: &Figure1Options) -> Result<Figure1, EvalError> {
         domains.push((d, results));
     }
     let run_seconds = clock.elapsed().as_secs_f64();
+    // The tie rule each setting's REGAL.C used (none for methods without REGAL.C).
+    let tie_rules: Vec<_> = domains
+        .first()
+        .map(|(_, results)| results.iter().map(|r| r.experiment.tie_rule()).collect())
+        .unwrap_or_default();
     bar.finish_and_clear();
     drop(runtime);
     let _ = std::fs::remove_dir_all(&ledgers);
@@ -322,7 +327,8 @@ pub fn run(o: &Figure1Options) -> Result<Figure1, EvalError> {
         "groups": o.groups,
         "settings": settings
             .iter()
-            .map(|st| json!({"method": st.method, "teachers": st.group, "ties": st.ties}))
+            .zip(&tie_rules)
+            .map(|(st, ties)| json!({"method": st.method, "teachers": st.group, "ties": ties}))
             .collect::<Vec<_>>(),
         "transport": o.transport.to_string(),
         "horizon": o.horizon,
