@@ -77,11 +77,10 @@ impl TieBreak {
 }
 
 impl fmt::Display for TieBreak {
+    /// The command-line name (`advice`, `least-tried`), which is also the serde name.
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            TieBreak::Advice => "advice",
-            TieBreak::LeastTried => "least-tried",
-        })
+        use clap::ValueEnum as _;
+        f.write_str(self.to_possible_value().expect("no variant is skipped").get_name())
     }
 }
 
