@@ -296,8 +296,9 @@ fn identical_seeds_give_identical_csv() {
     assert_eq!(lines.len(), 1 + 3 * 4);
     assert!(lines[0].starts_with("domain,method,teachers,trial,iteration,steps,total_reward,average_reward"));
     assert!(lines[1].starts_with("combination-lock:n=10,ours,\"random:6,optimal:2\",0,1,200,"), "{}", lines[1]);
-    // budget_spent (third from the end, before budget_spent_total and ties) lists the 8 teachers.
-    assert_eq!(lines[4].rsplit(',').nth(2).unwrap().split(';').count(), 8, "{}", lines[4]);
+    // budget_spent (before budget_spent_total, ties and learner) lists the 8 teachers.
+    assert_eq!(lines[4].rsplit(',').nth(3).unwrap().split(';').count(), 8, "{}", lines[4]);
+    assert!(lines[4].ends_with(",advice,regal"), "{}", lines[4]);
 }
 
 #[test]
@@ -383,4 +384,28 @@ fn the_run_moves_to_another_thread() {
     .join()
     .unwrap();
     assert_eq!(there.records(), here.records());
+}
+
+/// R-max (known-ness threshold 1) learns Block Dude, which REGAL.C with the paper's radius never
+/// does: within 0.02 of lambda* = -17/19 after 30,000 steps alone; in the mixing loop with 10
+/// worst teachers (replanned on UCRL2's rule too, `--replan episodes`: R-max explores by
+/// replanning as pairs become known) within 200,000 steps.
+#[test]
+fn rmax_learns_block_dude() {
+    for (method, teachers, iterations) in [("regal", "optimal:1", 3), ("ours", "worst:10", 20)] {
+        let mut args = RunArgs::for_domain("block-dude");
+        args.method = method.into();
+        args.teachers = teachers.into();
+        args.learner.learner = "rmax:1".into();
+        args.learner.replan = "episodes".into();
+        args.learner.iterations = iterations;
+        args.learner.steps = 10_000;
+        args.trials = 1;
+        let out = experiment::execute(&args).unwrap();
+        let lambda = out.experiment.lambda_star();
+        assert!((lambda + 17.0 / 19.0).abs() < 1e-9);
+        let last = out.curves[0].last().unwrap();
+        assert!((last.average_reward - lambda).abs() < 0.02, "{method}: {} vs {lambda}", last.average_reward);
+        assert!(out.csv.lines().nth(1).unwrap().ends_with(",rmax:1"), "the CSV names the learner");
+    }
 }

@@ -88,6 +88,8 @@ pub struct Figure1Options {
     pub groups: Vec<String>,
     /// The tie rules the mixing loop runs under, one set of settings each (default: both).
     pub ties: Vec<TieBreak>,
+    /// The student's own learner (`regal`, `rmax:<m>`), for the mixing loop and REGAL.C alone.
+    pub learner: String,
     /// Transport of the mixing loop's teachers.
     pub transport: Transport,
     /// Trials per setting.
@@ -116,6 +118,7 @@ impl Default for Figure1Options {
             domains: DOMAINS.iter().map(|s| s.to_string()).collect(),
             groups: GROUPS.iter().map(|s| s.to_string()).collect(),
             ties: vec![TieBreak::Advice, TieBreak::LeastTried],
+            learner: "regal".into(),
             transport: Transport::Local,
             trials: 10,
             seed: 0,
@@ -212,6 +215,9 @@ pub struct Figure1Args {
     /// REGAL.C's tie rules for the mixing loop, one set of settings each.
     #[arg(long, value_enum, value_delimiter = ',', default_values = ["advice", "least-tried"])]
     pub ties: Vec<TieBreak>,
+    /// The student's own learner: regal or rmax:<m> (see `experiment run --help`).
+    #[arg(long, default_value = "regal")]
+    pub learner: String,
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,
@@ -224,6 +230,7 @@ impl Figure1Args {
             domains: self.domains.clone(),
             groups: self.groups.clone(),
             ties: self.ties.clone(),
+            learner: self.learner.clone(),
             transport: self.transport,
             trials: self.trials,
             seed: self.seed,
@@ -271,6 +278,7 @@ pub fn run(o: &Figure1Options) -> Result<Figure1, EvalError> {
         for st in &settings {
             let mut a = paper_args(d, &st.method, &st.group, o.trials, o.seed);
             a.learner.ties = st.ties;
+            a.learner.learner = o.learner.clone();
             a.learner.iterations = iterations;
             a.learner.steps = steps;
             a.jobs = o.jobs;
@@ -540,7 +548,12 @@ fn write_outputs(o: &Figure1Options, fig: &mut Figure1, iterations: usize, steps
         avg_panels.push(avg_panel);
         reg_panels.push(reg_panel);
     }
-    let what = format!("{} trials, {iterations} x {steps} steps, seed {}, {} transport", o.trials, o.seed, o.transport);
+    let mut what =
+        format!("{} trials, {iterations} x {steps} steps, seed {}, {} transport", o.trials, o.seed, o.transport);
+    if o.learner != "regal" {
+        // "REGAL.C" and "ours" then stand for this learner alone and in the mixing loop.
+        what.push_str(&format!(", learner {}", o.learner));
+    }
     for (stem, text) in [("average_reward", &avg_csv), ("regret", &reg_csv), ("summary", &sum_csv)] {
         let path = o.out.join(format!("{stem}.csv"));
         write_file(&path, text)?;

@@ -104,6 +104,9 @@ pub struct TrialOptions {
     /// REGAL.C's tie rule in the mixing loop: advice or least-tried (see `experiment run --help`).
     #[arg(long, value_enum, default_value_t = crate::regal::TieBreak::Advice)]
     pub ties: crate::regal::TieBreak,
+    /// The student's own learner: regal or rmax:<m> (see `experiment run --help`).
+    #[arg(long, default_value = "regal")]
+    pub learner: String,
 }
 
 impl TrialOptions {
@@ -132,6 +135,7 @@ impl TrialOptions {
         a.learner.iterations = self.iterations;
         a.learner.steps = self.steps;
         a.learner.ties = self.ties;
+        a.learner.learner = self.learner.clone();
         a.jobs = self.jobs;
         Ok(Experiment::from_args(&a)?)
     }

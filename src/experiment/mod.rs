@@ -33,7 +33,7 @@ use crate::mdp::Mdp;
 use crate::measures::{mean_and_se, IterationRecord};
 use crate::mixing::{BetaSchedule, Construction, MixMode, MixingConfig, MixingError, MixingRun};
 use crate::policies::PolicyError;
-use crate::regal::{RegalConfig, RegalError, RewardModel, TieBreak};
+use crate::regal::{Optimism, RegalConfig, RegalError, RewardModel, TieBreak};
 use crate::seeding;
 use crate::solver::{solve, Solution, SolveOptions, SolverError};
 use std::fmt;
@@ -127,6 +127,11 @@ pub struct LearnerArgs {
     /// earlier rule; pi_hat_1 uniform). REGAL.C alone always uses least-tried.
     #[arg(long, value_enum, default_value_t = TieBreak::Advice)]
     pub ties: TieBreak,
+    /// The student's own learner: regal (REGAL.C, the paper's) or rmax:<m> (R-max with
+    /// known-ness threshold m). It is also the learner of REGAL.C alone (`--method regal`) and of
+    /// the advising baselines.
+    #[arg(long, default_value = "regal")]
+    pub learner: String,
 }
 
 /// The options of `experiment run` (clap derives the command line from them).
@@ -306,6 +311,7 @@ impl Experiment {
             e => Some(e.parse::<f64>().map_err(|_| invalid("epsilon", format!("{e:?}: expected ucrl or a number")))?),
         };
         let regal = RegalConfig {
+            optimism: args.learner.learner.parse()?,
             epsilon,
             span_bound: args.learner.span_bound,
             delta: args.learner.delta,
@@ -357,6 +363,11 @@ impl Experiment {
             Method::Regal | Method::Advising(_) => Some(TieBreak::LeastTried),
             Method::Rlpa | Method::Optimal => None,
         }
+    }
+
+    /// The method's own learner (`regal`, `rmax:<m>`), none for methods that do not learn.
+    pub fn learner(&self) -> Option<Optimism> {
+        self.tie_rule().map(|_| self.mixing.regal.optimism)
     }
 
     /// lambda*, the optimal gain.

@@ -84,6 +84,49 @@ impl fmt::Display for TieBreak {
     }
 }
 
+/// The optimistic model the planner builds from the counts: which learner of the optimistic
+/// family this is (docs/design.md §6). Both are planned by the same span-constrained extended
+/// value iteration; only the confidence set of each pair differs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Optimism {
+    /// REGAL.C: the paper's L1 confidence set around P_hat (radius times the confidence scale).
+    #[default]
+    Regal,
+    /// R-max (Brafman & Tennenholtz 2002): a pair tried fewer than `m` times is unknown and
+    /// fully optimistic (it pays the largest reward and may lead to any state); a known pair's
+    /// model is its empirical one, with no confidence set.
+    Rmax {
+        /// The known-ness threshold (at least 1).
+        m: u64,
+    },
+}
+
+impl FromStr for Optimism {
+    type Err = RegalError;
+    fn from_str(s: &str) -> Result<Self, RegalError> {
+        let bad = |message: String| RegalError::Invalid { field: "learner", message };
+        match s.split_once(':') {
+            None if s == "regal" => Ok(Optimism::Regal),
+            Some(("rmax", m)) => match m.parse::<u64>() {
+                Ok(m) if m >= 1 => Ok(Optimism::Rmax { m }),
+                _ => Err(bad(format!("{s:?}: the known-ness threshold m must be a whole number >= 1"))),
+            },
+            None if s == "rmax" => Err(bad("rmax needs its known-ness threshold, e.g. rmax:16".into())),
+            _ => Err(bad(format!("{s:?}: expected regal or rmax:<m>"))),
+        }
+    }
+}
+
+impl fmt::Display for Optimism {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Optimism::Regal => f.write_str("regal"),
+            Optimism::Rmax { m } => write!(f, "rmax:{m}"),
+        }
+    }
+}
+
 /// How the planner treats rewards.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 pub enum RewardModel {
@@ -131,6 +174,9 @@ pub struct RegalConfig {
     pub epsilon: Option<f64>,
     /// Sweep limit per planning call (the plan then reports `converged: false`).
     pub max_sweeps: usize,
+    /// REGAL.C's confidence sets, or R-max's known/unknown pairs.
+    #[serde(default)]
+    pub optimism: Optimism,
 }
 
 impl Default for RegalConfig {
@@ -143,6 +189,7 @@ impl Default for RegalConfig {
             rewards: RewardModel::Known,
             epsilon: None,
             max_sweeps: 100_000,
+            optimism: Optimism::Regal,
         }
     }
 }

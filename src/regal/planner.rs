@@ -2,7 +2,7 @@
 //! ScOpt, Fruit, Pirotta, Lazaric & Ortner, ICML 2018), see the module docs of [`crate::regal`].
 
 use super::inner::{extreme_value, rank_states, Direction};
-use super::{Counts, RegalConfig, RewardModel, StochasticPolicy};
+use super::{Counts, Optimism, RegalConfig, RewardModel, StochasticPolicy};
 use crate::mdp::Mdp;
 use serde::{Deserialize, Serialize};
 
@@ -174,16 +174,24 @@ impl Planner {
                 sc.prob.push(c as f64 / n as f64);
             }
             sc.offsets.push(sc.next.len());
-            sc.radius.push(l1_radius(n_s, n_a, t, config.delta, n, config.confidence_scale));
+            // R-max: an unknown pair may go anywhere and pays the most; a known one is exact.
+            let (radius, unknown) = match config.optimism {
+                Optimism::Regal => (l1_radius(n_s, n_a, t, config.delta, n, config.confidence_scale), false),
+                Optimism::Rmax { m } if n < m => (2.0, true),
+                Optimism::Rmax { .. } => (0.0, false),
+            };
+            sc.radius.push(radius);
             let r = match config.rewards {
+                _ if unknown => 1.0,
                 RewardModel::Known => (mdp.pair_reward(p) - lo) / width,
+                RewardModel::Estimated if n == 0 => 1.0,
                 RewardModel::Estimated => {
-                    if n == 0 {
-                        1.0
-                    } else {
-                        let mean = (counts.reward_sum(p) / n as f64 - lo) / width;
-                        (mean + reward_radius(n_s, n_a, t, config.delta, n, config.confidence_scale)).min(1.0)
-                    }
+                    let mean = (counts.reward_sum(p) / n as f64 - lo) / width;
+                    let bonus = match config.optimism {
+                        Optimism::Regal => reward_radius(n_s, n_a, t, config.delta, n, config.confidence_scale),
+                        Optimism::Rmax { .. } => 0.0,
+                    };
+                    (mean + bonus).min(1.0)
                 }
             };
             sc.reward.push(r);

@@ -289,3 +289,70 @@ fn tie_rule_names_agree_between_the_command_line_and_serde() {
         assert_eq!(<TieBreak as clap::ValueEnum>::from_str(name, false).unwrap(), rule);
     }
 }
+
+#[test]
+fn rmax_learner_names_parse_and_refuse_clearly() {
+    assert_eq!("regal".parse::<Optimism>().unwrap(), Optimism::Regal);
+    assert_eq!("rmax:16".parse::<Optimism>().unwrap(), Optimism::Rmax { m: 16 });
+    assert_eq!(Optimism::Rmax { m: 16 }.to_string(), "rmax:16");
+    for (bad, needle) in
+        [("rmax", "needs its known-ness threshold"), ("rmax:0", ">= 1"), ("rmax:x", ">= 1"), ("ucrl", "expected")]
+    {
+        let e = bad.parse::<Optimism>().unwrap_err().to_string();
+        assert!(e.starts_with("learner: ") && e.contains(needle), "{bad}: {e}");
+    }
+}
+
+/// R-max with threshold m: a pair tried fewer than m times pays the largest reward and may go
+/// anywhere (radius 2); a known pair is its empirical model exactly (radius 0, its own reward).
+#[test]
+fn rmax_known_pairs_are_exact_and_unknown_ones_fully_optimistic() {
+    let m = chain(false);
+    let config = RegalConfig { optimism: Optimism::Rmax { m: 2 }, epsilon: Some(1e-10), ..RegalConfig::default() };
+    let (stay, step) = (m.pair_of(2, 0).unwrap(), m.pair_of(0, 0).unwrap());
+    let mut counts = Counts::new(&m);
+    counts.record(step, 1, 0.0);
+    counts.record(step, 1, 0.0); // twice: known
+    counts.record(stay, 2, 1.0); // once: still unknown
+    let mut planner = Planner::new();
+    planner.plan(&m, &counts, &config);
+    assert_eq!(planner.confidence_set(step), (vec![(1, 1.0)], 0.0));
+    assert_eq!(planner.optimistic_reward(step), 0.0, "a known pair pays its own reward");
+    assert_eq!(planner.confidence_set(stay).1, 2.0);
+    let untried = m.pair_of(1, 0).unwrap();
+    for p in [stay, untried] {
+        assert_eq!(planner.optimistic_reward(p), 1.0, "an unknown pair pays the largest reward");
+    }
+
+    // Every pair known and exact: R-max plans the true MDP, so it is the exact solver's policy.
+    for n in [3, 10] {
+        let lock = combination_lock::build(n);
+        let counts = exact_counts(&lock, 10.0);
+        let config = RegalConfig { optimism: Optimism::Rmax { m: 1 }, ..exact_config(1000.0) };
+        let plan = Planner::new().plan(&lock, &counts, &config);
+        let exact = solve(&lock, &SolveOptions::default()).unwrap();
+        assert!((plan.stats.optimistic_gain - exact.gain).abs() < 1e-8, "n = {n}");
+        assert_eq!(plan.policy.greedy_actions(&lock), exact.policy);
+    }
+
+    // One pair unknown on an otherwise exact lock: the optimistic gain is the largest reward, and
+    // the plan heads for the unknown pair (reset `b` in state 3 of 10, never tried).
+    let lock = combination_lock::build(10);
+    let mut counts = exact_counts(&lock, 10.0);
+    let unknown = lock.pair_of(3, 1).unwrap();
+    let mut pruned = Counts::new(&lock);
+    for p in 0..lock.n_pairs() {
+        if p != unknown {
+            for &(s2, c) in counts.successors(p) {
+                for _ in 0..c {
+                    pruned.record(p, s2 as usize, lock.pair_reward(p));
+                }
+            }
+        }
+    }
+    counts = pruned;
+    let config = RegalConfig { optimism: Optimism::Rmax { m: 1 }, ..exact_config(1000.0) };
+    let plan = Planner::new().plan(&lock, &counts, &config);
+    assert!((plan.stats.optimistic_gain - 1.0).abs() < 1e-6, "{}", plan.stats.optimistic_gain);
+    assert_eq!(plan.policy.greedy_actions(&lock)[3], 1, "the unknown pair");
+}
