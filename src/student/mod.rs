@@ -264,8 +264,9 @@ where
 
     // Slots the checkpoint knows beyond the listed teachers were discovered: give them back.
     let known: Vec<String> = known_teachers.into_iter().filter(|a| !config.teachers.contains(a)).collect();
-    let advisor =
-        RemoteAdvisor::discover(&config.teachers, &known, mdp.name(), mdp.fingerprint(), config.remote.clone()).await?;
+    // A round must not close early below the grand teacher's quorum.
+    let remote = RemoteOptions { quorum: exp.mixing.grand_teacher.quorum, ..config.remote.clone() };
+    let advisor = RemoteAdvisor::discover(&config.teachers, &known, mdp.name(), mdp.fingerprint(), remote).await?;
     exp.teachers = group_label(&advisor.status());
     tracing::info!(teachers = %exp.teachers, alive = advisor.alive(), "connected to teachers");
 

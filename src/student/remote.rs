@@ -66,8 +66,10 @@ pub struct RemoteOptions {
     pub retries: u32,
     /// First retry delay; doubles with every retry.
     pub backoff: Duration,
-    /// Close a round as soon as its majority is certain.
+    /// Close a round as soon as its majority is certain (and it has `quorum` votes).
     pub early_close: bool,
+    /// Votes the grand teacher needs for advice: a round never closes early below it.
+    pub quorum: usize,
     /// Find the teachers by resolving a name instead of (or besides) a fixed list.
     pub discovery: Option<Discovery>,
 }
@@ -82,6 +84,7 @@ impl Default for RemoteOptions {
             retries: 3,
             backoff: Duration::from_millis(20),
             early_close: true,
+            quorum: 1,
             discovery: None,
         }
     }
@@ -686,7 +689,7 @@ impl RemoteAdvisor {
                 *votes.entry(action).or_default() += 1;
             }
             outcomes.push((i, outcome));
-            if self.options.early_close && decided(&votes, outstanding) {
+            if self.options.early_close && decided(&votes, outstanding, self.options.quorum) {
                 break;
             }
         }
@@ -814,8 +817,12 @@ fn is_refusal(code: Code) -> bool {
 }
 
 /// Whether the leading action wins whatever the `outstanding` replies say (strictly, so no
-/// tie rule can change the result).
-fn decided(votes: &HashMap<usize, usize>, outstanding: usize) -> bool {
+/// tie rule can change the result), with at least `quorum` votes in (below it, the vote would
+/// give no advice and the state would be asked again).
+fn decided(votes: &HashMap<usize, usize>, outstanding: usize, quorum: usize) -> bool {
+    if votes.values().sum::<usize>() < quorum {
+        return false;
+    }
     let mut counts: Vec<usize> = votes.values().copied().collect();
     counts.sort_unstable_by(|a, b| b.cmp(a));
     let leader = counts.first().copied().unwrap_or(0);
@@ -885,11 +892,16 @@ mod tests {
     #[test]
     fn majority_certainty() {
         let v: HashMap<usize, usize> = [(0, 6)].into_iter().collect();
-        assert!(decided(&v, 3));
-        assert!(!decided(&v, 6));
+        assert!(decided(&v, 3, 1));
+        assert!(!decided(&v, 6, 1));
         let v: HashMap<usize, usize> = [(0, 4), (1, 2)].into_iter().collect();
-        assert!(decided(&v, 1));
-        assert!(!decided(&v, 2), "a tie is still possible");
-        assert!(!decided(&HashMap::new(), 0), "no votes decide nothing");
+        assert!(decided(&v, 1, 1));
+        assert!(!decided(&v, 2, 1), "a tie is still possible");
+        assert!(!decided(&HashMap::new(), 0, 1), "no votes decide nothing");
+        // Quorum 3: two agreeing votes with one reply outstanding are a certain majority, but
+        // closing would leave the state below quorum (no advice, asked again).
+        let v: HashMap<usize, usize> = [(0, 2)].into_iter().collect();
+        assert!(decided(&v, 1, 2));
+        assert!(!decided(&v, 1, 3));
     }
 }
