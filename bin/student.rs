@@ -112,7 +112,7 @@ struct RunCommand {
     /// Wait for every reply (up to the deadline) even when the vote is already decided.
     #[arg(long)]
     no_early_close: bool,
-    /// Serve GET /status (JSON) on this address, for example 127.0.0.1:7070.
+    /// Serve GET /status (JSON) and GET /status.html (a live page) on this address, for example 127.0.0.1:7070.
     #[arg(long, value_name = "ADDR")]
     status: Option<SocketAddr>,
     /// No progress bar.

@@ -3,8 +3,13 @@
 #   docker build -f deploy/Dockerfile -t policy-advice:0.1.0 .      (from the repository root)
 # Stage 1 builds with the Rust toolchain (protoc is vendored: nothing else is needed);
 # stage 2 is a slim Debian with the binaries only, running as an unprivileged user.
+# Without a registry (deploy/build-image.sh): podman build --pull=never
+#   --build-context builder=DIR (DIR/out holds prebuilt release binaries; it replaces stage 1)
+#   --build-arg RUNTIME_BASE=localhost/debian:bookworm-slim (a debootstrap image, deploy/base-image.sh)
 
 ARG RUST_VERSION=1.95
+# The runtime base: any Debian bookworm (glibc 2.36) image.
+ARG RUNTIME_BASE=debian:bookworm-slim
 FROM rust:${RUST_VERSION}-slim-bookworm AS builder
 WORKDIR /src
 # Dependencies first, so that a source change does not rebuild them: build a stub crate with the
@@ -29,7 +34,7 @@ RUN find src bin -name '*.rs' -exec touch {} + \
  && cp target/release/teacher target/release/student target/release/experiment /out/ \
  && strip --strip-debug /out/*
 
-FROM debian:bookworm-slim AS runtime
+FROM ${RUNTIME_BASE} AS runtime
 # A fixed, unprivileged uid/gid (10001) so that volumes can be prepared for it.
 RUN groupadd --system --gid 10001 advice \
  && useradd --system --uid 10001 --gid advice --home-dir /data --shell /usr/sbin/nologin advice \

@@ -108,7 +108,8 @@ services:
     volumes:
       - student-data:/data
     ports:
-      - "127.0.0.1:7070:7070"
+      # STUDENT_STATUS_PUBLISH=127.0.0.1: lets podman/docker pick the host port (the tests do).
+      - "${STUDENT_STATUS_PUBLISH:-127.0.0.1:7070}:7070"
     depends_on:
       teacher-1:
         condition: service_healthy

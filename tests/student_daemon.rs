@@ -325,6 +325,9 @@ async fn status_endpoint_reports_progress() {
         if s.iteration == 3 {
             let addr = s.status_endpoint.expect("the status endpoint reports where it listens");
             let body = handle.block_on(policy_advice::http::get(addr, "/status")).unwrap();
+            let page = handle.block_on(policy_advice::http::get(addr, "/status.html")).unwrap();
+            assert!(page.contains("data-points=\"3\"") && page.contains("http-equiv=\"refresh\""), "{page}");
+            assert_eq!(page.matches("data-health=\"alive\"").count(), 2, "{page}");
             *s2.lock().unwrap() = Some(body);
         }
     })

@@ -9,8 +9,10 @@
 //! `curve.json`); at the end it writes the cached grand-teacher policy (`grand_teacher.json`)
 //! and a summary (`summary.json`). With `resume`, a run continues from its checkpoint and ends
 //! with byte-identical output to an uninterrupted run with the same seed. Progress goes to an
-//! optional status endpoint (HTTP, `GET /status` as JSON), to `tracing` and to a progress bar.
+//! optional status endpoint (HTTP, `GET /status` as JSON, `GET /status.html` as a page for a
+//! person: [`page`]), to `tracing` and to a progress bar.
 
+pub mod page;
 pub mod remote;
 
 use crate::advisor::Advisor;
@@ -279,15 +281,28 @@ where
     };
     let endpoint = listener.as_ref().and_then(|l| l.local_addr().ok());
     let status = Arc::new(Mutex::new(status_of(&exp, &run, &advisor, endpoint)));
+    // The curve so far, for the HTML page.
+    let curve: Arc<Mutex<Vec<page::Point>>> =
+        Arc::new(Mutex::new(run.records().iter().map(page::Point::from).collect()));
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let status_server = listener.map(|listener| {
         tracing::info!(addr = ?endpoint, "status endpoint: GET /status");
+        if let Some(addr) = endpoint {
+            // Like a teacher's `listening on` line: scripts that bound port 0 read it from here.
+            eprintln!("status on http://{addr}/status (JSON) and http://{addr}/status.html (page)");
+        }
         let shared = Arc::clone(&status);
+        let shared_curve = Arc::clone(&curve);
         let route = move |path: &str| match path {
             "/status" | "/" => Some(crate::http::Page {
                 content_type: "application/json",
                 body: json(&*shared.lock().expect("status lock")),
             }),
+            "/status.html" => {
+                let s = shared.lock().expect("status lock").clone();
+                let points = shared_curve.lock().expect("curve lock").clone();
+                Some(crate::http::Page { content_type: "text/html; charset=utf-8", body: page::render(&s, &points) })
+            }
             _ => None,
         };
         tokio::spawn(crate::http::serve(listener, route, async {
@@ -296,6 +311,7 @@ where
     });
 
     let shared = Arc::clone(&status);
+    let curve_points = Arc::clone(&curve);
     let progress = config.progress;
     let result = tokio::task::spawn_blocking(move || -> Result<(StudentReport, RemoteAdvisor), StudentError> {
         let mut advisor = advisor;
@@ -330,6 +346,7 @@ where
                 alive = s.teachers_alive,
                 "iteration done"
             );
+            curve_points.lock().expect("curve lock").push(page::Point::from(&record));
             bar.set_position(record.cumulative_steps);
             bar.set_message(format!(
                 "iteration {} avg reward {:.4} (lambda* {:.4}) teachers alive {}",
