@@ -37,6 +37,7 @@ start=$EPOCHREALTIME
 podman build --quiet --pull=never --network=none \
     --build-context "builder=$ctx" \
     --build-arg "RUNTIME_BASE=$base" \
-    -f deploy/Dockerfile -t "$image" . >/dev/null
+    -f deploy/Dockerfile -t "$image" . >"$PODMAN_SCRATCH/build.log" 2>&1 \
+    || { cat "$PODMAN_SCRATCH/build.log"; exit 1; }
 echo "built $image in $(elapsed "$start") s: $(podman image inspect --format '{{.Size}}' "$image" | numfmt --to=iec)" \
     "(binaries $(du -ch "$ctx"/out/* | tail -1 | cut -f1))"

@@ -62,7 +62,9 @@ def test_rust_student_uses_a_python_teacher_beside_rust_teachers(rust_teacher, p
     fp = Teacher(rust[0].addr, "x").fingerprint
     ledger = tmp_path / "py-ledger.json"
     py = python_teacher(export(tmp_path), fp, budget=4, ledger=ledger)
-    run = student(tmp_path, [*rust, py], "run")
+    # Every reply within the deadline votes (the Rust teachers answer first: with the default
+    # early close the vote is decided before the Python teacher's reply arrives).
+    run = student(tmp_path, [*rust, py], "run", "--no-early-close")
     assert run.returncode == 0, run.stderr
     s = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert s["done"] and s["iteration"] == 6

@@ -4,7 +4,7 @@ Ask teachers in three lines::
 
     from advice_client import Teachers
     teachers = Teachers(["127.0.0.1:50051", "127.0.0.1:50052"], student="s1")
-    print(teachers.vote(17))   # the majority action of the teachers in state 17
+    print(teachers.vote(7))    # the majority action of the teachers in state 7
 
 One teacher, every RPC::
 
