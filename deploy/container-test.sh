@@ -133,10 +133,12 @@ ok "podman stop (SIGTERM): drained and exited 0"
 # ---------------------------------------------------------------------------------------------
 log "2. four teachers and a student on the test's bridge network, discovery by DNS"
 n=4
+# A task large enough that the student keeps asking its teachers for the whole run.
+task=random-mdp:states=20000,actions=4,successors=5,seed=1
 for i in $(seq 1 $n); do
     podman run -d --name "$run-t$i" --label "$label" "${hardened[@]}" --network "$run-net" \
         --network-alias teachers -v "$run-ledger-$i:/data" \
-        -e TEACHER_DOMAIN=grid-world -e TEACHER_BUDGET=states "$image" >/dev/null
+        -e TEACHER_DOMAIN=$task -e TEACHER_BUDGET=states "$image" >/dev/null
 done
 for i in $(seq 1 $n); do
     wait_until 30 healthy_in "$run-t$i" || fail "teacher $i never became healthy"
@@ -146,15 +148,15 @@ ip_of() { podman inspect --format "{{(index .NetworkSettings.Networks \"$run-net
 victim_ip=$(ip_of "$run-t$n")
 podman run -d --name "$run-student" --label "$label" "${hardened[@]}" --network "$run-net" \
     -p 127.0.0.1::7070 -v "$run-student:/data" "$image" \
-    student run --domain grid-world --teachers-dns teachers:50051 --dns-interval-ms 300 \
-    --student-id ct-student --iterations 30 --steps 600 --out /data/run --status 0.0.0.0:7070 --quiet >/dev/null
+    student run --domain "$task" --teachers-dns teachers:50051 --dns-interval-ms 300 \
+    --student-id ct-student --iterations 40 --steps 300 --out /data/run --status 0.0.0.0:7070 --quiet >/dev/null
 sport=$(host_port "$run-student" 7070)
 iteration_at_least() {
     local it
     it=$("$student" status --addr "127.0.0.1:$sport" 2>/dev/null | python3 -c 'import json,sys; print(json.load(sys.stdin)["iteration"])')
     [[ -n "$it" && "$it" -ge "$1" ]]
 }
-wait_until 120 iteration_at_least 3 || fail "the student made no progress: $(podman logs --tail 20 "$run-student" 2>&1)"
+wait_until 120 iteration_at_least 2 || fail "the student made no progress: $(podman logs --tail 20 "$run-student" 2>&1)"
 "$student" status --addr "127.0.0.1:$sport" >"$work/status-before-kill.json"
 python3 - "$work/status-before-kill.json" "$n" <<'EOF' || fail "the student did not discover every teacher"
 import json, sys
@@ -197,7 +199,7 @@ done
 podman restart -t 15 "$run-t1" >/dev/null
 podman rm -f -t 15 "$run-t2" >/dev/null
 podman run -d --name "$run-t2" --label "$label" "${hardened[@]}" --network "$run-net" \
-    --network-alias teachers -v "$run-ledger-2:/data" -e TEACHER_DOMAIN=grid-world "$image" >/dev/null
+    --network-alias teachers -v "$run-ledger-2:/data" -e TEACHER_DOMAIN=$task "$image" >/dev/null
 podman start "$run-t$n" >/dev/null
 for i in 1 2 $n; do wait_until 30 healthy_in "$run-t$i" || fail "teacher $i did not come back"; done
 for i in $(seq 1 $((n - 1))); do

@@ -38,17 +38,20 @@ wait_until() { # SECONDS CMD...: a bounded poll
 }
 
 teachers=()
+# A task large enough that the student still asks its teachers after many iterations.
+domain=random-mdp:states=20000,actions=4,successors=5,seed=1
 for i in 1 2 3; do
-    "$bin/teacher" serve --domain grid-world --listen 127.0.0.1:0 --ledger "$work/t$i.redb" \
+    "$bin/teacher" serve --domain "$domain" --listen 127.0.0.1:0 --ledger "$work/t$i.redb" \
         >"$work/t$i.out" 2>"$work/t$i.err" &
     pids+=($!)
     eval "tpid$i=$!"
     wait_until 30 grep -q '^listening on' "$work/t$i.out" || fail "teacher $i did not start"
     teachers+=(--teacher "http://$(awk '/^listening on/ {print $3; exit}' "$work/t$i.out")")
 done
-# Long enough to be watched; it is stopped at the end (SIGTERM, exit 130).
-"$bin/student" run --domain grid-world "${teachers[@]}" --iterations 400 --steps 1500 \
-    --student-id page-test --out "$work/run" --status 127.0.0.1:0 --quiet \
+# Long enough to be watched; it is stopped at the end (SIGTERM, exit 130). --no-early-close: with
+# early close a dead teacher whose query is cancelled once the two others agree is never marked down.
+"$bin/student" run --domain "$domain" "${teachers[@]}" --iterations 2000 --steps 300 \
+    --student-id page-test --out "$work/run" --status 127.0.0.1:0 --quiet --no-early-close \
     >"$work/student.out" 2>"$work/student.err" &
 spid=$!
 pids+=("$spid")
@@ -65,7 +68,7 @@ dump() { # FILE: what Chromium rendered (the DOM after load), no network but 127
         --proxy-server=http://127.0.0.1:9 --host-resolver-rules='MAP * ~NOTFOUND, EXCLUDE 127.0.0.1' \
         --user-data-dir="$work/profile" --dump-dom "$url" >"$1" 2>"$work/chromium.err"
 }
-check() { # FILE MIN_POINTS EXPECTED_HEALTH(csv): check the rendered DOM
+check() { # FILE MIN_POINTS EXPECTED_HEALTH(csv) LAMBDA_STAR: check the rendered DOM
     python3 - "$@" <<'EOF'
 import re, sys
 from html.parser import HTMLParser
@@ -89,10 +92,11 @@ class P(HTMLParser):
 p = P(); p.feed(html)
 assert p.svg is not None, "no inline SVG curve"
 n = int(p.svg["data-points"])
-assert n >= min_points and p.circles == n, (n, p.circles)
+assert n >= min_points, (n, min_points)
 assert len(p.ids["curve-line"].split()) == n
 lam = float(p.text["lambda-star"])
-assert 0 < lam < 1, lam
+assert abs(lam - float(sys.argv[4])) < 1e-4, (lam, sys.argv[4])
+assert f"lambda* {lam:.4f}" in html, "the SVG marks lambda*"
 frac = float(p.text["advised-fraction"].split()[0])
 assert 0 <= frac <= 1, frac
 assert p.rows == health, (p.rows, health)
@@ -106,7 +110,8 @@ EOF
 
 wait_until 120 at_least 2 || fail "the student made no progress"
 dump "$work/page1.html"
-first=$(check "$work/page1.html" 2 alive,alive,alive) || fail "first page: $first"
+lambda_star=$(curl -fsS "$json_url" | python3 -c 'import json,sys; print(json.load(sys.stdin)["lambda_star"])')
+first=$(check "$work/page1.html" 2 alive,alive,alive "$lambda_star") || fail "first page: $first"
 ok "Chromium rendered: $first"
 n1=$(grep -o 'data-points="[0-9]*"' "$work/page1.html" | grep -o '[0-9]*')
 
@@ -116,7 +121,7 @@ down() { curl -fsS "$json_url" | python3 -c 'import json,sys; t=json.load(sys.st
 wait_until 60 down || fail "the student never noticed teacher 3 was killed"
 wait_until 60 at_least $((n1 + 1)) || fail "no further progress"
 dump "$work/page2.html"
-second=$(check "$work/page2.html" $((n1 + 1)) alive,alive,down) || fail "second page: $second"
+second=$(check "$work/page2.html" $((n1 + 1)) alive,alive,down "$lambda_star") || fail "second page: $second"
 ok "after teacher 3 was killed, Chromium rendered: $second"
 if [[ -n "${SCREENSHOT:-}" ]]; then
     timeout 60 chromium --headless --no-sandbox --disable-gpu --no-first-run --disable-background-networking \

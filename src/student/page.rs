@@ -51,7 +51,10 @@ fn curve_svg(points: &[Point], lambda_star: f64, iterations: usize) -> String {
     let lo = points.iter().map(|p| p.average_reward).fold(lambda_star.min(0.0), f64::min);
     let hi = points.iter().map(|p| p.average_reward).fold(lambda_star, f64::max);
     let span = if hi - lo > 1e-12 { hi - lo } else { 1.0 };
-    let n = iterations.max(points.len()).max(2) as f64;
+    // The x axis runs to the planned iteration count, or a little past the curve's end when the
+    // plan is much longer (so that a long run's first iterations are not squeezed to a line).
+    let shown = iterations.min((points.len() + points.len() / 4).max(10)).max(points.len()).max(2);
+    let n = shown as f64;
     let x = |i: usize| PAD + (i as f64 - 1.0) / (n - 1.0) * (W - 2.0 * PAD);
     let y = |v: f64| H - PAD + (lo - v) / span * (H - 2.0 * PAD);
     let mut svg = String::new();
@@ -76,10 +79,12 @@ fn curve_svg(points: &[Point], lambda_star: f64, iterations: usize) -> String {
     );
     let _ = write!(
         svg,
-        r##"<text x="{PAD}" y="{}" font-size="11">{lo:.3}</text><text x="{PAD}" y="{}" font-size="11">{hi:.3}</text><text x="{}" y="{}" font-size="11" text-anchor="middle">iteration</text>"##,
+        r##"<text x="{PAD}" y="{}" font-size="11">{lo:.3}</text><text x="{PAD}" y="{}" font-size="11">{hi:.3}</text><text x="{}" y="{}" font-size="11" text-anchor="middle">iteration</text><text x="{}" y="{}" font-size="11" text-anchor="end">{shown}</text>"##,
         H - PAD + 14.0,
         PAD - 6.0,
         W / 2.0,
+        H - 8.0,
+        W - PAD,
         H - 8.0
     );
     if !points.is_empty() {
@@ -90,7 +95,8 @@ fn curve_svg(points: &[Point], lambda_star: f64, iterations: usize) -> String {
             r##"<polyline id="curve-line" fill="none" stroke="#2659a5" stroke-width="2" points="{}"/>"##,
             coords.join(" ")
         );
-        for p in points {
+        // Markers (with a tooltip) only while there are few enough to see.
+        for p in points.iter().filter(|_| points.len() <= 100) {
             let _ = write!(
                 svg,
                 r##"<circle cx="{:.1}" cy="{:.1}" r="2.5" fill="#2659a5"><title>iteration {}: {:.4}</title></circle>"##,
