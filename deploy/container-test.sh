@@ -48,9 +48,10 @@ cleanup() {
     fi
     local ids
     ids=$(podman ps -a -q --filter "label=$label"; podman ps -a -q --filter "label=io.podman.compose.project=$compose_project")
-    [[ -n "$ids" ]] && podman rm -f -t 0 $ids >/dev/null 2>&1
-    ids=$(podman volume ls -q --filter "label=$label"; podman volume ls -q --filter "label=io.podman.compose.project=$compose_project")
-    [[ -n "$ids" ]] && podman volume rm -f $ids >/dev/null 2>&1
+    [[ -n "$ids" ]] && xargs podman rm -f -t 0 <<<"$ids" >/dev/null 2>&1
+    ids=$(podman volume ls -q --filter "label=$label"; podman volume ls -q --filter "label=io.podman.compose.project=$compose_project"
+        podman volume ls -q --filter "name=^${compose_project}_")
+    [[ -n "$ids" ]] && xargs podman volume rm -f <<<"$ids" >/dev/null 2>&1
     podman network rm -f "$run-net" >/dev/null 2>&1
     podman network rm -f "${compose_project}_advice" >/dev/null 2>&1
     if ((rc != 0)); then
@@ -86,6 +87,10 @@ hardened=(--read-only --cap-drop ALL --security-opt no-new-privileges)
 # ---------------------------------------------------------------------------------------------
 log "1. one teacher container, asked from the host"
 podman network create --label "$label" "$run-net" >/dev/null
+# Every volume is made here, with the test's label, so that cleanup finds exactly these.
+for v in solo student $(seq -f 'ledger-%g' 1 4); do
+    podman volume create --label "$label" "$run-$v" >/dev/null
+done
 start=$EPOCHREALTIME
 podman run -d --name "$run-solo" --label "$label" "${hardened[@]}" --network "$run-net" \
     -p 127.0.0.1::50051 -p 127.0.0.1::9464 -v "$run-solo:/data" \
@@ -210,7 +215,7 @@ killed_spent=$(spent_of "$run-t$n")
 seen=$(python3 -c 'import json,sys; s=json.load(open(sys.argv[1])); ip=sys.argv[2]; print([s["budget_spent"][i] for i,t in enumerate(s["teachers"]) if ip in t["addr"]][0])' "$work/summary.json" "$victim_ip")
 [[ "$killed_spent" -ge "$seen" ]] || fail "the killed teacher's ledger lost charges: $killed_spent < $seen the student saw"
 ok "spent budgets unchanged across restart / remove+recreate (${before[*]}); the SIGKILLed teacher kept $killed_spent >= $seen charges"
-podman rm -f -t 5 $(podman ps -a -q --filter "label=$label") >/dev/null
+podman ps -a -q --filter "label=$label" | xargs podman rm -f -t 5 >/dev/null
 
 # ---------------------------------------------------------------------------------------------
 log "4. deploy/compose.yaml with podman-compose: 10 teachers and a student"
@@ -250,7 +255,10 @@ ok "compose student finished with all 10 teachers voting"
 compose_up=
 left=$(podman ps -a -q --filter "label=io.podman.compose.project=$compose_project" | wc -l)
 [[ "$left" == 0 ]] || fail "compose down left $left containers"
-ok "compose down -v: nothing left"
+left=$(podman volume ls -q --filter "name=^${compose_project}_" | wc -l)
+[[ "$left" == 0 ]] || fail "compose down -v left $left volumes"
+ok "compose down -v: no container or volume left"
 
 log "$passed checks passed"
+log "wall time $SECONDS s"
 echo "container-test: $passed passed, 0 failed"

@@ -7,7 +7,8 @@
 #   systemd-analyze      (Debian)  verify the units; `security --offline` scores their hardening
 #   ShellCheck (shellcheck, Debian) the shell scripts here and in netns/
 #   a static check of the Dockerfile (COPY sources exist, runtime stage is non-root)
-# The image itself is not built: this machine has the docker client but no Docker engine.
+# The image itself is built and run by deploy/build-image.sh and deploy/container-test.sh (podman,
+# no registry; .ci/run runs them), not here.
 #
 #   deploy/validate.sh            run every check whose tool is installed (others: SKIP)
 #   deploy/validate.sh --install  install the tools first (pip, apt-get), then run everything
@@ -105,7 +106,8 @@ else report "systemd-analyze" SKIP "apt-get install systemd"; fi
 
 # 5. Shell scripts.
 if have shellcheck; then
-    if shellcheck "$here/validate.sh" "$here"/netns/*.sh >"$tmp/sc" 2>&1; then
+    if shellcheck -x "$here"/*.sh "$here"/netns/*.sh "$root/scripts/status-page-test.sh" \
+        "$root/.ci/install-deploy-deps.sh" "$root/clients/python/generate.sh" >"$tmp/sc" 2>&1; then
         report shellcheck PASS
     else
         cat "$tmp/sc"; report shellcheck FAIL
@@ -127,7 +129,7 @@ fi
 if docker info >/dev/null 2>&1; then
     report "docker build" SKIP "an engine is reachable: run docker build -f deploy/Dockerfile ."
 else
-    report "docker build" SKIP "no Docker engine on this machine"
+    report "docker build" SKIP "no Docker engine here: deploy/build-image.sh builds it with podman"
 fi
 
 echo "$pass passed, $fail failed, $((skip)) skipped"

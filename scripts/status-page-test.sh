@@ -132,4 +132,5 @@ if [[ -n "${SCREENSHOT:-}" ]]; then
 fi
 kill -TERM "$spid"
 wait "$spid" || true
+log "wall time $SECONDS s"
 echo "status-page-test: $passed passed, 0 failed"
