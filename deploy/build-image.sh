@@ -33,11 +33,15 @@ done
 # Same as the builder stage: debug info out (the release profile's symbols stay).
 strip --strip-debug "$ctx/out"/*
 
+old=$(podman image inspect --format '{{.Id}}' "$image" 2>/dev/null || true)
 start=$EPOCHREALTIME
 podman build --quiet --pull=never --network=none \
     --build-context "builder=$ctx" \
     --build-arg "RUNTIME_BASE=$base" \
     -f deploy/Dockerfile -t "$image" . >"$PODMAN_SCRATCH/build.log" 2>&1 \
     || { cat "$PODMAN_SCRATCH/build.log"; exit 1; }
+new=$(podman image inspect --format '{{.Id}}' "$image")
+# The image this one replaces (now untagged) is removed from the private store.
+if [[ -n "$old" && "$old" != "$new" ]]; then podman rmi "$old" >/dev/null 2>&1 || true; fi
 echo "built $image in $(elapsed "$start") s: $(podman image inspect --format '{{.Size}}' "$image" | numfmt --to=iec)" \
     "(binaries $(du -ch "$ctx"/out/* | tail -1 | cut -f1))"

@@ -7,6 +7,8 @@
 # network alias `teachers`, which Docker's DNS resolves to every teacher container
 # (--teachers-dns teachers:50051), so a teacher that is stopped drops out and one that is
 # started comes back. The teachers' health check is the gRPC health service (`teacher health`).
+# With podman-compose (no registry, no systemd: health conditions are ignored) start the teachers,
+# poll `teacher health`, then the student: deploy/README.md, deploy/container-test.sh.
 
 x-teacher: &teacher
   image: policy-advice:0.1.0

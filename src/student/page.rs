@@ -22,7 +22,12 @@ pub struct Point {
 
 impl From<&IterationRecord> for Point {
     fn from(r: &IterationRecord) -> Self {
-        Point { iteration: r.iteration, average_reward: r.average_reward, steps: r.steps, advised_steps: r.advised_steps }
+        Point {
+            iteration: r.iteration,
+            average_reward: r.average_reward,
+            steps: r.steps,
+            advised_steps: r.advised_steps,
+        }
     }
 }
 
@@ -115,9 +120,8 @@ fn curve_svg(points: &[Point], lambda_star: f64, iterations: usize) -> String {
 pub fn render(status: &Status, points: &[Point]) -> String {
     let (steps, advised) = points.iter().fold((0u64, 0u64), |(s, a), p| (s + p.steps, a + p.advised_steps));
     let fraction = if steps > 0 { advised as f64 / steps as f64 } else { 0.0 };
-    let last_fraction = points
-        .last()
-        .map_or(0.0, |p| if p.steps > 0 { p.advised_steps as f64 / p.steps as f64 } else { 0.0 });
+    let last_fraction =
+        points.last().map_or(0.0, |p| if p.steps > 0 { p.advised_steps as f64 / p.steps as f64 } else { 0.0 });
     let state = if status.done { "done" } else { "running" };
     let mut h = String::new();
     h.push_str("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">");
