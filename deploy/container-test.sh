@@ -127,6 +127,18 @@ if [[ "${BENCH:-0}" == 1 ]]; then
     haddr="http://$(awk '/^listening on/ {print $3; exit}' "$work/host-teacher.out")"
     "$teacher" bench --addr "$haddr" --uncharged-samples 5000 --charged-samples 50 --clients 1 --seconds 1 \
         --stream-window 0 >"$work/bench-host.txt" 2>&1
+    # Start-to-serving, five more times (podman run -> health SERVING from the host).
+    times=()
+    for i in 1 2 3 4 5; do
+        t0=$EPOCHREALTIME
+        podman run -d --name "$run-start$i" --label "$label" "${hardened[@]}" --network "$run-net" \
+            -p 127.0.0.1::50051 -e TEACHER_DOMAIN=block-dude "$image" >/dev/null
+        p=$(host_port "$run-start$i" 50051)
+        wait_until 30 "$teacher" health --addr "http://127.0.0.1:$p" --timeout-secs 1 || fail "start $i"
+        times+=("$(elapsed "$t0")")
+        podman rm -f -t 0 "$run-start$i" >/dev/null
+    done
+    log "start-to-serving (s): ${times[*]}"
     log "round trip host->container:"; grep -iE 'uncharged|charged' "$work/bench-container.txt" | head -4
     log "round trip host->host process:"; grep -iE 'uncharged|charged' "$work/bench-host.txt" | head -4
 fi

@@ -77,6 +77,8 @@ def test_invalid_argument(rust_teacher):
     assert code(lambda: t.advise(N + 1)) == "INVALID_ARGUMENT"  # unknown state
     assert code(lambda: Teacher(addr, "").advise(0)) == "INVALID_ARGUMENT"  # empty student id
     assert code(lambda: Teacher(addr, "bad\nid").advise(0)) == "INVALID_ARGUMENT"  # control character
+    assert code(lambda: Teacher(addr, "x" * 257).advise(0)) == "INVALID_ARGUMENT"  # over 256 bytes
+    assert Teacher(addr, "x" * 256).advise(0).charged  # 256 is allowed
     assert code(lambda: Teacher(addr, "s1", fingerprint="").advise(0)) == "INVALID_ARGUMENT"
     assert code(lambda: t.advise_batch([0, 1, 2, 3, 4])) == "INVALID_ARGUMENT"  # over --max-batch
     assert t.budget().spent == 0
