@@ -48,7 +48,7 @@ cleanup() {
     fi
     local ids
     ids=$(podman ps -a -q --filter "label=$label"; podman ps -a -q --filter "label=io.podman.compose.project=$compose_project")
-    [[ -n "$ids" ]] && xargs podman rm -f -t 0 <<<"$ids" >/dev/null 2>&1
+    [[ -n "$ids" ]] && xargs podman rm -f -v -t 0 <<<"$ids" >/dev/null 2>&1
     ids=$(podman volume ls -q --filter "label=$label"; podman volume ls -q --filter "label=io.podman.compose.project=$compose_project"
         podman volume ls -q --filter "name=^${compose_project}_")
     [[ -n "$ids" ]] && xargs podman volume rm -f <<<"$ids" >/dev/null 2>&1
@@ -136,7 +136,7 @@ if [[ "${BENCH:-0}" == 1 ]]; then
         p=$(host_port "$run-start$i" 50051)
         wait_until 30 "$teacher" health --addr "http://127.0.0.1:$p" --timeout-secs 1 || fail "start $i"
         times+=("$(elapsed "$t0")")
-        podman rm -f -t 0 "$run-start$i" >/dev/null
+        podman rm -f -v -t 0 "$run-start$i" >/dev/null
     done
     log "start-to-serving (s): ${times[*]}"
     log "round trip host->container:"; grep -iE 'uncharged|charged' "$work/bench-container.txt" | head -4
@@ -214,7 +214,7 @@ for i in $(seq 1 $((n - 1))); do
     [[ "${before[$i]}" -gt 0 ]] || fail "teacher $i charged nothing"
 done
 podman restart -t 15 "$run-t1" >/dev/null
-podman rm -f -t 15 "$run-t2" >/dev/null
+podman rm -f -v -t 15 "$run-t2" >/dev/null
 podman run -d --name "$run-t2" --label "$label" "${hardened[@]}" --network "$run-net" \
     --network-alias teachers -v "$run-ledger-2:/data" -e TEACHER_DOMAIN=$task "$image" >/dev/null
 podman start "$run-t$n" >/dev/null
@@ -227,7 +227,7 @@ killed_spent=$(spent_of "$run-t$n")
 seen=$(python3 -c 'import json,sys; s=json.load(open(sys.argv[1])); ip=sys.argv[2]; print([s["budget_spent"][i] for i,t in enumerate(s["teachers"]) if ip in t["addr"]][0])' "$work/summary.json" "$victim_ip")
 [[ "$killed_spent" -ge "$seen" ]] || fail "the killed teacher's ledger lost charges: $killed_spent < $seen the student saw"
 ok "spent budgets unchanged across restart / remove+recreate (${before[*]}); the SIGKILLed teacher kept $killed_spent >= $seen charges"
-podman ps -a -q --filter "label=$label" | xargs podman rm -f -t 5 >/dev/null
+podman ps -a -q --filter "label=$label" | xargs podman rm -f -v -t 5 >/dev/null
 
 # ---------------------------------------------------------------------------------------------
 log "4. deploy/compose.yaml with podman-compose: 10 teachers and a student"
