@@ -130,7 +130,9 @@ fn figure1_writes_csvs_plots_and_manifest() {
     assert_eq!(curves.lines().count(), 1 + 2 * 8 * 2 * 3);
     assert_eq!(std::fs::read_to_string(dir.path().join("average_reward.csv")).unwrap().lines().count(), 1 + 2 * 8 * 3);
     assert!(curves.lines().any(|l| l.starts_with("combination-lock:n=10,ours,optimal:3,") && l.ends_with(",advice")));
-    assert!(curves.lines().any(|l| l.starts_with("combination-lock:n=10,ours,optimal:3,") && l.ends_with(",least-tried")));
+    assert!(curves
+        .lines()
+        .any(|l| l.starts_with("combination-lock:n=10,ours,optimal:3,") && l.ends_with(",least-tried")));
     assert!(fig.summary.contains("ours optimal:3 (least-tried ties)"));
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("manifest.json")).unwrap()).unwrap();

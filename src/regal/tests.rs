@@ -270,14 +270,11 @@ fn advice_breaks_ties_but_never_beats_a_strictly_better_action() {
 
 #[test]
 fn advice_replaces_only_the_optimistic_side_of_a_mixture() {
-    let mut pi = StochasticPolicy::with_ties(
-        vec![Choice { optimistic: 0, pessimistic: 2, weight: 0.25 }],
-        {
-            let mut t = Ties::with_states(1);
-            t.push_state(&[0, 1]);
-            t
-        },
-    );
+    let mut pi = StochasticPolicy::with_ties(vec![Choice { optimistic: 0, pessimistic: 2, weight: 0.25 }], {
+        let mut t = Ties::with_states(1);
+        t.push_state(&[0, 1]);
+        t
+    });
     assert_eq!(pi.choice(0, Some(1)), Choice { optimistic: 1, pessimistic: 2, weight: 0.25 });
     assert!(pi.ties.fits(1, 3) && !pi.ties.fits(2, 3) && !pi.ties.fits(1, 1));
     pi.ties = Ties::default();
