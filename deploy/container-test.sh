@@ -182,6 +182,10 @@ assert len(s["teachers"]) == n and all(t["discovered"] and t["verified"] for t i
 assert s["done"] is False
 EOF
 ok "the student found all $n teachers by DNS (teachers:50051) and is at iteration $(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["iteration"])' "$work/status-before-kill.json")"
+curl -fsS "http://127.0.0.1:$sport/status.html" >"$work/status.html"
+rows=$(grep -o 'class="teacher" data-health="alive"' "$work/status.html" | wc -l)
+[[ "$rows" == "$n" ]] || fail "status.html from the student container shows $rows healthy teachers, not $n"
+ok "the student container's /status.html shows $n healthy teachers"
 podman kill --signal KILL "$run-t$n" >/dev/null
 ok "teacher $n ($victim_ip) SIGKILLed mid-run"
 timeout 600 podman wait "$run-student" >"$work/student-exit.txt" || fail "the student did not finish"

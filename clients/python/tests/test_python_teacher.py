@@ -57,6 +57,17 @@ def test_python_teacher_speaks_the_protocol(rust_teacher, python_teacher, tmp_pa
     assert Teachers([rust.addr, py.addr], "s4").vote(4) == 0
 
 
+def test_python_teacher_ledger_survives_a_restart(rust_teacher, python_teacher, tmp_path):
+    fp = Teacher(rust_teacher(DOMAIN).addr, "x").fingerprint
+    task, ledger = export(tmp_path), tmp_path / "ledger.json"
+    py = python_teacher(task, fp, budget=5, ledger=ledger)
+    t = Teacher(py.addr, "s1")
+    assert [t.advise(s).budget_left for s in (0, 1)] == [4, 3]
+    assert py.terminate() == 0
+    again = Teacher(python_teacher(task, fp, budget=5, ledger=ledger).addr, "s1")
+    assert (again.budget().spent, again.advise(2).budget_left) == (2, 2)
+
+
 def test_rust_student_uses_a_python_teacher_beside_rust_teachers(rust_teacher, python_teacher, tmp_path):
     rust = [rust_teacher(DOMAIN), rust_teacher(DOMAIN)]
     fp = Teacher(rust[0].addr, "x").fingerprint
