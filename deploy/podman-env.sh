@@ -52,7 +52,9 @@ unqualified-search-registries = ["localhost"]
 short-name-mode = "permissive"
 EOF
 
-export PODMAN_SCRATCH
+# debootstrap, iptables (used by netavark) and friends live in sbin.
+case ":$PATH:" in *:/usr/sbin:*) ;; *) PATH="$PATH:/usr/local/sbin:/usr/sbin:/sbin" ;; esac
+export PATH PODMAN_SCRATCH
 export CONTAINERS_STORAGE_CONF="$PODMAN_SCRATCH/conf/storage.conf"
 export CONTAINERS_CONF="$PODMAN_SCRATCH/conf/containers.conf"
 export CONTAINERS_REGISTRIES_CONF="$PODMAN_SCRATCH/conf/registries.conf"
