@@ -5,7 +5,7 @@
 //! errors.
 //!
 //! * `--horizon paper` (default): 10 iterations of 200 steps, beta_i = 0.5^i, delta = 0.8,
-//!   H = 1000, budgets |S| (DESIGN §6).
+//!   H = 1000, budgets |S| (docs/design.md §6).
 //! * `--horizon long`: 20 iterations of 5,000 steps (100,000 steps; a fixed iteration length,
 //!   so the mixing loop replans REGAL.C 20 times, Algorithm 3; REGAL.C alone still replans on
 //!   UCRL2's doubling rule inside). `--iterations` / `--steps` override either horizon.
@@ -311,6 +311,11 @@ pub fn run(o: &Figure1Options) -> Result<Figure1, EvalError> {
         domains.push((d, results));
     }
     let run_seconds = clock.elapsed().as_secs_f64();
+    // The tie rule each setting's REGAL.C used (none for methods without REGAL.C).
+    let tie_rules: Vec<_> = domains
+        .first()
+        .map(|(_, results)| results.iter().map(|r| r.experiment.tie_rule()).collect())
+        .unwrap_or_default();
     bar.finish_and_clear();
     drop(runtime);
     let _ = std::fs::remove_dir_all(&ledgers);
@@ -322,7 +327,8 @@ pub fn run(o: &Figure1Options) -> Result<Figure1, EvalError> {
         "groups": o.groups,
         "settings": settings
             .iter()
-            .map(|st| json!({"method": st.method, "teachers": st.group, "ties": st.ties}))
+            .zip(&tie_rules)
+            .map(|(st, ties)| json!({"method": st.method, "teachers": st.group, "ties": ties}))
             .collect::<Vec<_>>(),
         "transport": o.transport.to_string(),
         "horizon": o.horizon,

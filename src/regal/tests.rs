@@ -280,3 +280,12 @@ fn advice_replaces_only_the_optimistic_side_of_a_mixture() {
     pi.ties = Ties::default();
     assert_eq!(pi.choice(0, Some(1)).optimistic, 0);
 }
+
+#[test]
+fn tie_rule_names_agree_between_the_command_line_and_serde() {
+    for (rule, name) in [(TieBreak::Advice, "advice"), (TieBreak::LeastTried, "least-tried")] {
+        assert_eq!(rule.to_string(), name);
+        assert_eq!(serde_json::to_string(&rule).unwrap(), format!("\"{name}\""));
+        assert_eq!(<TieBreak as clap::ValueEnum>::from_str(name, false).unwrap(), rule);
+    }
+}
