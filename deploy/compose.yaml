@@ -7,6 +7,8 @@
 # network alias `teachers`, which Docker's DNS resolves to every teacher container
 # (--teachers-dns teachers:50051), so a teacher that is stopped drops out and one that is
 # started comes back. The teachers' health check is the gRPC health service (`teacher health`).
+# With podman-compose (no registry, no systemd: health conditions are ignored) start the teachers,
+# poll `teacher health`, then the student: deploy/README.md, deploy/container-test.sh.
 
 x-teacher: &teacher
   image: policy-advice:0.1.0
@@ -108,7 +110,8 @@ services:
     volumes:
       - student-data:/data
     ports:
-      - "127.0.0.1:7070:7070"
+      # STUDENT_STATUS_PUBLISH=127.0.0.1: lets podman/docker pick the host port (the tests do).
+      - "${STUDENT_STATUS_PUBLISH:-127.0.0.1:7070}:7070"
     depends_on:
       teacher-1:
         condition: service_healthy
