@@ -74,7 +74,7 @@ struct HealthArgs {
 struct ServeArgs {
     /// TOML file with any of the settings below (keys: domain, policy, listen, ledger, budget, tokens, tls_cert,
     /// tls_key, client_ca, metrics, max_message_bytes, max_batch, concurrency, max_streams_per_connection,
-    /// request_timeout_secs, shutdown_grace_secs, worker_threads, log).
+    /// request_timeout_secs, shutdown_grace_secs, stream_idle_timeout_secs, keepalive_secs, worker_threads, log).
     #[arg(long, env = "TEACHER_CONFIG", value_name = "FILE")]
     config: Option<PathBuf>,
     /// The task: combination-lock[:n=10], grid-world[:map=FILE,p=0.8], block-dude or mdp:FILE.json. Required.
@@ -120,6 +120,21 @@ struct ServeArgs {
     /// Most concurrent HTTP/2 streams per connection [default: 256].
     #[arg(long, env = "TEACHER_MAX_STREAMS_PER_CONNECTION", value_name = "N")]
     max_streams_per_connection: Option<u32>,
+    /// Close an AdviseStream that sends no query for this many seconds [default: 60].
+    #[arg(long, env = "TEACHER_STREAM_IDLE_TIMEOUT_SECS", value_name = "SECS")]
+    stream_idle_timeout_secs: Option<f64>,
+    /// HTTP/2 keepalive: ping idle connections this often, in seconds; a ping unanswered for 20 s drops the
+    /// connection [default: 30].
+    #[arg(long, env = "TEACHER_KEEPALIVE_SECS", value_name = "SECS")]
+    keepalive_secs: Option<f64>,
+    /// Start a new ledger in an existing empty (0-byte) --ledger file (refused otherwise, since a ledger that lost
+    /// its contents would give every student a fresh budget).
+    #[arg(long)]
+    init: bool,
+    /// Accept a --budget other than the one recorded in the ledger, and record the change in it (refused
+    /// otherwise).
+    #[arg(long)]
+    budget_change: bool,
     /// Per-request timeout in seconds [default: 30].
     #[arg(long, env = "TEACHER_REQUEST_TIMEOUT_SECS", value_name = "SECS")]
     request_timeout_secs: Option<f64>,
@@ -262,11 +277,13 @@ struct FileSettings {
     max_streams_per_connection: Option<u32>,
     request_timeout_secs: Option<f64>,
     shutdown_grace_secs: Option<f64>,
+    stream_idle_timeout_secs: Option<f64>,
+    keepalive_secs: Option<f64>,
     worker_threads: Option<usize>,
     log: Option<String>,
 }
 
-const FILE_KEYS: [&str; 18] = [
+const FILE_KEYS: [&str; 20] = [
     "domain",
     "policy",
     "listen",
@@ -283,6 +300,8 @@ const FILE_KEYS: [&str; 18] = [
     "max_streams_per_connection",
     "request_timeout_secs",
     "shutdown_grace_secs",
+    "stream_idle_timeout_secs",
+    "keepalive_secs",
     "worker_threads",
     "log",
 ];
@@ -343,6 +362,8 @@ fn read_config(path: &Path) -> Result<FileSettings> {
             }
             "request_timeout_secs" => s.request_timeout_secs = Some(secs()?),
             "shutdown_grace_secs" => s.shutdown_grace_secs = Some(secs()?),
+            "stream_idle_timeout_secs" => s.stream_idle_timeout_secs = Some(secs()?),
+            "keepalive_secs" => s.keepalive_secs = Some(secs()?),
             "worker_threads" => s.worker_threads = Some(count()? as usize),
             "log" => s.log = Some(string()?),
             other => bail!("config file {file}: unknown field `{other}` (known fields: {})", FILE_KEYS.join(", ")),
@@ -416,7 +437,18 @@ fn settings(args: ServeArgs) -> Result<Settings> {
             Some(v) => positive_secs(v, "shutdown grace")?,
             None => d.shutdown_grace,
         },
+        stream_idle_timeout: match args.stream_idle_timeout_secs.or(file.stream_idle_timeout_secs) {
+            Some(v) => positive_secs(v, "stream idle timeout")?,
+            None => d.stream_idle_timeout,
+        },
+        keepalive_interval: match args.keepalive_secs.or(file.keepalive_secs) {
+            Some(v) => positive_secs(v, "keepalive")?,
+            None => d.keepalive_interval,
+        },
+        keepalive_timeout: d.keepalive_timeout,
     };
+    config.ledger_options.init = args.init;
+    config.ledger_options.budget_change = args.budget_change;
     Ok(Settings {
         config,
         listen: args.listen.or(file.listen).unwrap_or_else(|| SocketAddr::from(([127, 0, 0, 1], 50051))),

@@ -49,3 +49,4 @@ pub mod service;
 pub mod solver;
 pub mod stdout;
 pub mod student;
+pub mod text;

@@ -121,8 +121,11 @@ pub fn load(spec: &str) -> Result<Mdp, DomainError> {
         "combination-lock" => {
             s.check_keys(&["n"])?;
             let n: usize = s.parsed("n", combination_lock::DEFAULT_N)?;
-            if n == 0 {
-                return Err(DomainError::Parameter { param: "n".into(), message: "the lock needs n >= 1".into() });
+            if n == 0 || n >= crate::mdp::MAX_STATES {
+                return Err(DomainError::Parameter {
+                    param: "n".into(),
+                    message: format!("the lock needs 1 <= n < {}", crate::mdp::MAX_STATES),
+                });
             }
             Ok(combination_lock::build(n))
         }
@@ -150,6 +153,23 @@ pub fn load(spec: &str) -> Result<Mdp, DomainError> {
                     message: "states, actions and successors must all be at least 1".into(),
                 });
             }
+            let limit = |param: &str, value: usize, max: usize| {
+                if value > max {
+                    Err(DomainError::Parameter { param: param.into(), message: format!("{value} is more than {max}") })
+                } else {
+                    Ok(())
+                }
+            };
+            limit("states", states, crate::mdp::MAX_STATES)?;
+            limit("actions", actions, crate::mdp::MAX_ACTIONS)?;
+            let transitions = states.saturating_mul(actions).saturating_mul(successors.min(states));
+            limit("successors", transitions, crate::mdp::MAX_TRANSITIONS).map_err(|_| DomainError::Parameter {
+                param: "successors".into(),
+                message: format!(
+                    "states x actions x successors = {transitions} transitions, at most {} are supported",
+                    crate::mdp::MAX_TRANSITIONS
+                ),
+            })?;
             Ok(random_mdp::build(states, actions, successors, seed))
         }
         other => Err(DomainError::Unknown(other.into())),

@@ -40,13 +40,29 @@
 //!   the file is reported as corruption.
 //! * table `meta`: the task fingerprint and policy the ledger was written for. A ledger is
 //!   refused by a teacher serving another task or another policy, since its recorded actions
-//!   would not be that teacher's.
+//!   would not be that teacher's. It also holds every student's budget: a teacher restarted with
+//!   another budget is refused unless it says so ([`LedgerOptions::budget_change`]), and the
+//!   change is then recorded in the table (`budget_changes`).
+//!
+//! # Damage and failure
+//! * Opening checks the whole file (redb's checksums, then every record); a damaged file is
+//!   refused with an error naming it, and a panic inside the storage layer on a damaged file is
+//!   caught and reported the same way. An existing empty (0-byte) file is refused unless
+//!   [`LedgerOptions::init`] says to start a new ledger in it: a file that lost its contents must
+//!   not silently give every student a fresh budget.
+//! * A failed commit (a full disk, an I/O error) fails only the charges of that batch (nothing of
+//!   it was acknowledged); the writer then closes the database and reopens it every
+//!   [`LedgerOptions::retry_interval`], reloading the committed records from the file and
+//!   proving that a write can be made durable again, before it takes charges again. Meanwhile
+//!   [`Ledger::healthy`] is false (the teacher's health check says NOT_SERVING) and new charges
+//!   are refused at once; re-asks of recorded pairs are still answered.
 
-use redb::{Database, Durability, ReadableTable, TableDefinition};
+use redb::{Database, Durability, ReadableTable, StorageBackend, TableDefinition};
 use std::collections::HashMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
+use std::time::Duration;
 use tokio::sync::{mpsc, oneshot};
 
 const CHARGES: TableDefinition<u64, (&str, u64, u32)> = TableDefinition::new("charges");
@@ -87,23 +103,161 @@ pub enum LedgerError {
         /// The state.
         state: u64,
     },
+    /// The file is damaged: its checksums do not match, or reading it failed inside the storage
+    /// layer.
+    #[error("ledger {path} is damaged ({message}); restore it from a backup, or move it away to start a new ledger")]
+    Damaged {
+        /// The ledger file.
+        path: String,
+        /// What was found.
+        message: String,
+    },
+    /// The file exists and is empty.
+    #[error("ledger {path} exists but is empty (0 bytes); a ledger that lost its records would give every student a fresh budget, so it is not taken as a new one: delete it, or pass --init to start a new ledger in it")]
+    Empty {
+        /// The ledger file.
+        path: String,
+    },
+    /// The ledger was written with another budget.
+    #[error("ledger {path} was written with a budget of {found} queries per student, but this teacher has {expected}; restart with the old budget, or pass --budget-change to record the change")]
+    BudgetMismatch {
+        /// The ledger file.
+        path: String,
+        /// The budget in the ledger.
+        found: u64,
+        /// The teacher's budget.
+        expected: u64,
+    },
+    /// The ledger cannot record charges now (a commit failed; the writer is recovering).
+    #[error("ledger {path} cannot record charges now ({message}); nothing was charged, retry later")]
+    Unavailable {
+        /// The ledger file.
+        path: String,
+        /// The last failure.
+        message: String,
+    },
     /// The ledger is closed (the teacher is shutting down); nothing was charged.
     #[error("the ledger is closed")]
     Closed,
 }
 
-/// Tuning of a [`Ledger`].
-#[derive(Clone, Copy, Debug)]
+/// A switch that makes the ledger's storage fail every write and sync with ENOSPC while it is
+/// on: the seam through which tests put a ledger through a full disk on a real file.
+#[derive(Debug, Default)]
+pub struct FaultSwitch {
+    failing: AtomicBool,
+}
+
+impl FaultSwitch {
+    /// Turn the failures on or off.
+    pub fn set(&self, failing: bool) {
+        self.failing.store(failing, Ordering::SeqCst);
+    }
+
+    fn check(&self) -> std::io::Result<()> {
+        if self.failing.load(Ordering::SeqCst) {
+            Err(std::io::Error::from_raw_os_error(libc::ENOSPC))
+        } else {
+            Ok(())
+        }
+    }
+}
+
+/// The ledger's redb storage: its file, with an optional [`FaultSwitch`].
+#[derive(Debug)]
+struct Backend {
+    file: redb::backends::FileBackend,
+    faults: Option<Arc<FaultSwitch>>,
+}
+
+impl Backend {
+    fn fault(&self) -> std::io::Result<()> {
+        self.faults.as_ref().map_or(Ok(()), |f| f.check())
+    }
+}
+
+impl StorageBackend for Backend {
+    fn len(&self) -> std::io::Result<u64> {
+        self.file.len()
+    }
+    fn read(&self, offset: u64, len: usize) -> std::io::Result<Vec<u8>> {
+        self.file.read(offset, len)
+    }
+    fn set_len(&self, len: u64) -> std::io::Result<()> {
+        self.fault()?;
+        self.file.set_len(len)
+    }
+    fn sync_data(&self, eventual: bool) -> std::io::Result<()> {
+        self.fault()?;
+        self.file.sync_data(eventual)
+    }
+    fn write(&self, offset: u64, data: &[u8]) -> std::io::Result<()> {
+        self.fault()?;
+        self.file.write(offset, data)
+    }
+}
+
+thread_local! {
+    static QUIET_PANICS: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Run `f`, turning a panic inside it (redb panics on some damaged files) into
+/// [`LedgerError::Damaged`] naming `path`, without printing the panic.
+fn guarded<T>(path: &str, f: impl FnOnce() -> Result<T, LedgerError>) -> Result<T, LedgerError> {
+    static HOOK: std::sync::Once = std::sync::Once::new();
+    HOOK.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if !QUIET_PANICS.with(|q| q.get()) {
+                previous(info)
+            }
+        }));
+    });
+    QUIET_PANICS.with(|q| q.set(true));
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+    QUIET_PANICS.with(|q| q.set(false));
+    r.unwrap_or_else(|panic| {
+        let what = panic
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| panic.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "a panic in the storage layer".into());
+        Err(LedgerError::Damaged { path: path.to_string(), message: format!("reading it failed: {}", cap(&what, 200)) })
+    })
+}
+
+/// `s`, cut to at most `max` bytes (on a character boundary) with "..." when cut.
+fn cap(s: &str, max: usize) -> String {
+    crate::text::truncate(s, max)
+}
+
+/// Tuning of a [`Ledger`], and what opening it may do.
+#[derive(Clone, Debug)]
 pub struct LedgerOptions {
     /// Most charges decided and committed in one write transaction.
     pub max_batch: usize,
     /// Capacity of the queue of charge jobs waiting for the writer (callers wait when it is full).
     pub queue: usize,
+    /// Start a new ledger in an existing empty (0-byte) file (refused otherwise).
+    pub init: bool,
+    /// Accept a budget other than the one recorded in the ledger, and record the change.
+    pub budget_change: bool,
+    /// After a failed commit, how often the writer tries to reopen the database.
+    pub retry_interval: Duration,
+    /// Fault injection for tests: the storage fails its writes while the switch is on.
+    pub faults: Option<Arc<FaultSwitch>>,
 }
 
 impl Default for LedgerOptions {
     fn default() -> Self {
-        LedgerOptions { max_batch: 4096, queue: 16384 }
+        LedgerOptions {
+            max_batch: 4096,
+            queue: 16384,
+            init: false,
+            budget_change: false,
+            retry_interval: Duration::from_secs(1),
+            faults: None,
+        }
     }
 }
 
@@ -205,7 +359,11 @@ enum Message {
 
 struct Shared {
     path: String,
+    file: PathBuf,
     budget: u64,
+    /// Whether charges can be recorded (false from a failed commit until the writer recovered).
+    healthy: tokio::sync::watch::Sender<bool>,
+    faults: Option<Arc<FaultSwitch>>,
     index: RwLock<Index>,
     stats: LedgerStats,
     closed: AtomicBool,
@@ -225,7 +383,47 @@ impl std::fmt::Debug for Ledger {
 }
 
 fn storage(path: &str) -> impl Fn(&dyn std::fmt::Display) -> LedgerError + '_ {
-    move |e| LedgerError::Storage { path: path.to_string(), message: e.to_string() }
+    move |e| LedgerError::Storage { path: path.to_string(), message: cap(&e.to_string(), 300) }
+}
+
+/// Open the redb database at `file` (created if missing) and check its checksums.
+fn open_db(file: &Path, shown: &str, init: bool, faults: Option<Arc<FaultSwitch>>) -> Result<Database, LedgerError> {
+    let err = storage(shown);
+    if let Ok(m) = std::fs::metadata(file) {
+        if m.is_file() && m.len() == 0 && !init {
+            return Err(LedgerError::Empty { path: shown.to_string() });
+        }
+    }
+    let f = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(file)
+        .map_err(|e| err(&e))?;
+    let backend = Backend { file: redb::backends::FileBackend::new(f).map_err(|e| err(&e))?, faults };
+    guarded(shown, || {
+        let mut db = redb::Builder::new().create_with_backend(backend).map_err(|e| match &e {
+            redb::DatabaseError::Storage(redb::StorageError::Io(io))
+                if io.kind() == std::io::ErrorKind::InvalidData =>
+            {
+                err(&format!("{e}: not a ledger (redb database) file, or a damaged one"))
+            }
+            redb::DatabaseError::Storage(redb::StorageError::Corrupted(m)) => {
+                LedgerError::Damaged { path: shown.to_string(), message: cap(m, 200) }
+            }
+            _ => err(&e),
+        })?;
+        match db.check_integrity() {
+            Ok(true) => Ok(db),
+            Ok(false) => Err(LedgerError::Damaged {
+                path: shown.to_string(),
+                message: "its checksums did not match and the storage layer had to repair it".into(),
+            }),
+            Err(redb::DatabaseError::Storage(redb::StorageError::Io(io))) => Err(err(&io)),
+            Err(e) => Err(LedgerError::Damaged { path: shown.to_string(), message: cap(&e.to_string(), 200) }),
+        }
+    })
 }
 
 impl Ledger {
@@ -235,18 +433,14 @@ impl Ledger {
     /// corrupt.
     pub fn open(path: &Path, meta: &LedgerMeta, budget: u64, options: LedgerOptions) -> Result<Ledger, LedgerError> {
         let shown = path.display().to_string();
-        let db = Database::create(path).map_err(|e| match &e {
-            redb::DatabaseError::Storage(redb::StorageError::Io(io))
-                if io.kind() == std::io::ErrorKind::InvalidData =>
-            {
-                storage(&shown)(&format!("{e}: not a ledger (redb database) file, or a damaged one"))
-            }
-            _ => storage(&shown)(&e),
-        })?;
-        let (index, next_seq) = Self::load(&db, &shown, meta)?;
+        let db = open_db(path, &shown, options.init, options.faults.clone())?;
+        let (index, next_seq) = guarded(&shown, || Self::load(&db, &shown, meta, budget, options.budget_change))?;
         let shared = Arc::new(Shared {
             path: shown,
+            file: path.to_path_buf(),
             budget,
+            healthy: tokio::sync::watch::Sender::new(true),
+            faults: options.faults.clone(),
             index: RwLock::new(index),
             stats: LedgerStats::default(),
             closed: AtomicBool::new(false),
@@ -254,14 +448,22 @@ impl Ledger {
         let (tx, rx) = mpsc::channel(options.queue.max(1));
         let writer_shared = shared.clone();
         let max_batch = options.max_batch.max(1);
+        let retry = options.retry_interval;
+        let meta = meta.clone();
         let writer = std::thread::Builder::new()
             .name("ledger-writer".into())
-            .spawn(move || writer_loop(db, writer_shared, rx, next_seq, max_batch))
+            .spawn(move || writer_loop(db, writer_shared, rx, next_seq, max_batch, retry, meta))
             .map_err(|e| LedgerError::Storage { path: shared.path.clone(), message: format!("writer thread: {e}") })?;
         Ok(Ledger { shared, tx, writer: Mutex::new(Some(writer)) })
     }
 
-    fn load(db: &Database, path: &str, meta: &LedgerMeta) -> Result<(Index, u64), LedgerError> {
+    fn load(
+        db: &Database,
+        path: &str,
+        meta: &LedgerMeta,
+        budget: u64,
+        budget_change: bool,
+    ) -> Result<(Index, u64), LedgerError> {
         let err = storage(path);
         // Create the tables and check or write the metadata in one transaction.
         let w = db.begin_write().map_err(|e| err(&e))?;
@@ -286,6 +488,36 @@ impl Ledger {
                     }
                 }
             }
+            let recorded = m.get("budget").map_err(|e| err(&e))?.map(|v| v.value().to_string());
+            let recorded = match recorded {
+                None => None,
+                Some(v) => Some(v.parse::<u64>().map_err(|_| LedgerError::Damaged {
+                    path: path.to_string(),
+                    message: format!("its budget {:?} is not a number", cap(&v, 40)),
+                })?),
+            };
+            match recorded {
+                Some(found) if found != budget && !budget_change => {
+                    return Err(LedgerError::BudgetMismatch { path: path.to_string(), found, expected: budget })
+                }
+                Some(found) if found != budget => {
+                    let mut changes = m
+                        .get("budget_changes")
+                        .map_err(|e| err(&e))?
+                        .map(|v| v.value().to_string())
+                        .unwrap_or_default();
+                    let when =
+                        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+                    changes.push_str(&format!("{when}:{found}->{budget};"));
+                    m.insert("budget_changes", changes.as_str()).map_err(|e| err(&e))?;
+                    m.insert("budget", budget.to_string().as_str()).map_err(|e| err(&e))?;
+                    tracing::warn!(ledger = %path, from = found, to = budget, "budget changed (--budget-change); recorded in the ledger");
+                }
+                Some(_) => {}
+                None => {
+                    m.insert("budget", budget.to_string().as_str()).map_err(|e| err(&e))?;
+                }
+            }
             w.open_table(CHARGES).map_err(|e| err(&e))?;
         }
         w.commit().map_err(|e| err(&e))?;
@@ -300,7 +532,7 @@ impl Ledger {
             let (student, state, action) = rec.value();
             let records = index.entry(student.to_string()).or_default();
             if records.actions.insert(state, action).is_some() {
-                return Err(LedgerError::Corrupt { path: path.to_string(), seq, student: student.to_string(), state });
+                return Err(LedgerError::Corrupt { path: path.to_string(), seq, student: cap(student, 64), state });
             }
             records.spent += 1;
             next_seq = seq + 1;
@@ -316,6 +548,17 @@ impl Ledger {
     /// Every student's budget.
     pub fn budget(&self) -> u64 {
         self.shared.budget
+    }
+
+    /// Whether charges can be recorded now (false after a failed commit until the writer has
+    /// reopened the database and made a write durable again).
+    pub fn healthy(&self) -> bool {
+        *self.shared.healthy.borrow()
+    }
+
+    /// Follows [`Ledger::healthy`].
+    pub fn health(&self) -> tokio::sync::watch::Receiver<bool> {
+        self.shared.healthy.subscribe()
     }
 
     /// Units spent by `student` (committed charges).
@@ -398,17 +641,79 @@ impl Drop for Ledger {
     }
 }
 
+/// After a failed commit: close the database, reopen it, reload the committed records (the file
+/// is the truth: a batch whose commit failed late may have landed, and then counts as spent), and
+/// prove with a durable write that charges can be recorded again.
+fn recover(shared: &Shared, meta: &LedgerMeta) -> Result<(Database, u64), LedgerError> {
+    let db = open_db(&shared.file, &shared.path, false, shared.faults.clone())?;
+    let (index, next_seq) = guarded(&shared.path, || Ledger::load(&db, &shared.path, meta, shared.budget, false))?;
+    let err = storage(&shared.path);
+    let mut w = db.begin_write().map_err(|e| err(&e))?;
+    w.set_durability(Durability::Immediate);
+    {
+        let mut m = w.open_table(META).map_err(|e| err(&e))?;
+        let when = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+        m.insert("recovered_at", when.to_string().as_str()).map_err(|e| err(&e))?;
+    }
+    w.commit().map_err(|e| err(&e))?;
+    let mut records = 0;
+    {
+        let mut shown = shared.index.write().unwrap_or_else(|p| p.into_inner());
+        *shown = index;
+        for r in shown.values() {
+            records += r.spent;
+        }
+    }
+    tracing::info!(ledger = %shared.path, records, "ledger recovered: charges are recorded again");
+    Ok((db, next_seq))
+}
+
 fn writer_loop(
     db: Database,
     shared: Arc<Shared>,
     mut rx: mpsc::Receiver<Message>,
     mut next_seq: u64,
     max_batch: usize,
+    retry: Duration,
+    meta: LedgerMeta,
 ) {
     let budget = shared.budget;
+    let mut db = Some(db);
+    // Why the database is closed (after a failed commit), until it is recovered.
+    let mut failure = String::new();
     let mut stop = false;
     while !stop {
-        let Some(first) = rx.blocking_recv() else { break };
+        if db.is_none() {
+            match recover(&shared, &meta) {
+                Ok((d, seq)) => {
+                    db = Some(d);
+                    next_seq = seq;
+                    shared.healthy.send_replace(true);
+                }
+                Err(e) => {
+                    tracing::debug!(ledger = %shared.path, error = %e, "ledger still cannot record charges");
+                    failure = match e {
+                        LedgerError::Storage { message, .. } | LedgerError::Damaged { message, .. } => message,
+                        other => cap(&other.to_string(), 300),
+                    };
+                }
+            }
+        }
+        let first = if db.is_some() {
+            match rx.blocking_recv() {
+                Some(m) => m,
+                None => break,
+            }
+        } else {
+            match rx.try_recv() {
+                Ok(m) => m,
+                Err(mpsc::error::TryRecvError::Empty) => {
+                    std::thread::sleep(retry);
+                    continue;
+                }
+                Err(mpsc::error::TryRecvError::Disconnected) => break,
+            }
+        };
         let mut jobs = Vec::new();
         let mut n_items = 0;
         match first {
@@ -465,13 +770,22 @@ fn writer_loop(
             }
         }
 
-        let committed = if new_records.is_empty() {
-            Ok(())
-        } else {
-            let started = std::time::Instant::now();
-            let r = commit(&db, &new_records);
-            tracing::debug!(records = new_records.len(), jobs = jobs.len(), elapsed = ?started.elapsed(), "ledger commit");
-            r
+        // The commit's outcome; on failure, what went wrong (without the file name).
+        let committed: Result<(), String> = match &db {
+            _ if new_records.is_empty() => Ok(()),
+            None => Err(failure.clone()),
+            Some(d) => {
+                let started = std::time::Instant::now();
+                let r = guarded(&shared.path, || {
+                    commit(d, &new_records).map_err(|message| LedgerError::Storage { path: String::new(), message })
+                })
+                .map_err(|e| match e {
+                    LedgerError::Storage { message, .. } | LedgerError::Damaged { message, .. } => message,
+                    other => other.to_string(),
+                });
+                tracing::debug!(records = new_records.len(), jobs = jobs.len(), elapsed = ?started.elapsed(), "ledger commit");
+                r
+            }
         };
         match committed {
             Ok(()) => {
@@ -493,10 +807,18 @@ fn writer_loop(
                     let _ = job.reply.send(Ok(outcomes));
                 }
             }
-            Err(e) => {
-                tracing::error!(ledger = %shared.path, error = %e, "ledger commit failed; nothing of this batch was charged");
+            Err(message) => {
+                if db.is_some() {
+                    tracing::error!(ledger = %shared.path, error = %message, "ledger commit failed; nothing of this batch was charged; reopening the database");
+                    failure = cap(&message, 300);
+                    // redb refuses every later write after an I/O error: close it and recover.
+                    db = None;
+                    shared.healthy.send_replace(false);
+                }
                 for job in jobs {
-                    let _ = job.reply.send(Err(LedgerError::Storage { path: shared.path.clone(), message: e.clone() }));
+                    let _ = job
+                        .reply
+                        .send(Err(LedgerError::Unavailable { path: shared.path.clone(), message: failure.clone() }));
                 }
             }
         }

@@ -6,7 +6,7 @@
 //! `transitions[i]` / `rewards[j]` (the i-th call of [`MdpBuilder::transition`] /
 //! [`MdpBuilder::reward`]), which is exactly the index in a JSON file.
 
-use super::{fingerprint, Mdp, MdpError, PROB_TOLERANCE};
+use super::{fingerprint, Mdp, MdpError, MAX_ABS_REWARD, MAX_ACTIONS, MAX_STATES, MAX_TRANSITIONS, PROB_TOLERANCE};
 use std::collections::BTreeMap;
 
 struct RawTransition {
@@ -93,6 +93,9 @@ impl MdpBuilder {
         let index = self.n_transitions_added;
         self.n_transitions_added += 1;
         let entry = format!("transitions[{index}]");
+        if index >= MAX_TRANSITIONS {
+            return Err(MdpError::entry(entry, format!("more than {MAX_TRANSITIONS} transitions")));
+        }
         self.check_state_action(&entry, s, a)?;
         if s2 >= self.n_states {
             return Err(MdpError::entry(
@@ -110,9 +113,7 @@ impl MdpBuilder {
             return Err(MdpError::entry(entry, format!("probability {p} is greater than 1")));
         }
         if let Some(r) = reward {
-            if !r.is_finite() {
-                return Err(MdpError::entry(entry, format!("reward {r} is not a finite number")));
-            }
+            check_reward(&entry, r)?;
         }
         self.transitions.entry((s, a)).or_default().push(RawTransition { index, next: s2, prob: p, reward });
         Ok(self)
@@ -124,9 +125,7 @@ impl MdpBuilder {
         self.n_rewards_added += 1;
         let entry = format!("rewards[{index}]");
         self.check_state_action(&entry, s, a)?;
-        if !r.is_finite() {
-            return Err(MdpError::entry(entry, format!("reward {r} is not a finite number")));
-        }
+        check_reward(&entry, r)?;
         if let Some((first, _)) = self.rewards.insert((s, a), (index, r)) {
             return Err(MdpError::entry(
                 entry,
@@ -141,6 +140,15 @@ impl MdpBuilder {
         let s_count = self.n_states;
         if s_count == 0 {
             return Err(MdpError::entry("states", "a task needs at least one state"));
+        }
+        if s_count > MAX_STATES {
+            return Err(MdpError::entry("states", format!("{s_count} states, at most {MAX_STATES} are supported")));
+        }
+        if self.n_actions > MAX_ACTIONS {
+            return Err(MdpError::entry(
+                "actions",
+                format!("{} actions, at most {MAX_ACTIONS} are supported", self.n_actions),
+            ));
         }
         if self.start >= s_count {
             return Err(MdpError::entry(
@@ -199,10 +207,10 @@ impl MdpBuilder {
             }
             let total: f64 = raw.iter().map(|t| t.prob).sum();
             if (total - 1.0).abs() > PROB_TOLERANCE {
-                let list: Vec<String> = raw.iter().map(|t| format!("transitions[{}]", t.index)).collect();
+                let list = crate::text::capped_list(raw.iter().map(|t| format!("transitions[{}]", t.index)));
                 return Err(MdpError::entry(
                     format!("state {s} action {a}"),
-                    format!("probabilities sum to {total}, not 1 (from {})", list.join(", ")),
+                    format!("probabilities sum to {total}, not 1 (from {list})"),
                 ));
             }
             let listed = self.rewards.get(&(s, a)).copied();
@@ -275,6 +283,20 @@ impl MdpBuilder {
         mdp.fingerprint = fingerprint::compute(&mdp);
         Ok(mdp)
     }
+}
+
+/// A reward must be a finite number within [-MAX_ABS_REWARD, MAX_ABS_REWARD].
+fn check_reward(entry: &str, r: f64) -> Result<(), MdpError> {
+    if !r.is_finite() {
+        return Err(MdpError::entry(entry, format!("reward {r} is not a finite number")));
+    }
+    if r.abs() > MAX_ABS_REWARD {
+        return Err(MdpError::entry(
+            entry,
+            format!("reward {r:e} is outside [-{MAX_ABS_REWARD:e}, {MAX_ABS_REWARD:e}] (rescale the task's rewards)"),
+        ));
+    }
+    Ok(())
 }
 
 /// Map -0.0 to 0.0 so that equal tasks hash equally.

@@ -41,6 +41,31 @@ pub fn from_json_str(text: &str, default_name: &str) -> Result<Mdp, MdpError> {
     };
     let n_states = count("states")?;
     let n_actions = count("actions")?;
+    // Declared sizes against the content and the limits, before anything is allocated for them.
+    let n_listed = match obj.get("transitions") {
+        Some(Value::Array(a)) => a.len(),
+        _ => 0,
+    };
+    if n_states > super::MAX_STATES {
+        return Err(MdpError::entry(
+            "states",
+            format!("{n_states} states, at most {} are supported", super::MAX_STATES),
+        ));
+    }
+    if n_actions > super::MAX_ACTIONS {
+        return Err(MdpError::entry(
+            "actions",
+            format!("{n_actions} actions, at most {} are supported", super::MAX_ACTIONS),
+        ));
+    }
+    if n_states > n_listed && obj.contains_key("transitions") {
+        return Err(MdpError::entry(
+            "states",
+            format!(
+                "{n_states} states declared but only {n_listed} transitions listed (every state needs at least one)"
+            ),
+        ));
+    }
     let mut b = MdpBuilder::new(name, n_states, n_actions);
     if obj.contains_key("start") {
         b.start(count("start")?);

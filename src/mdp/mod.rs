@@ -20,6 +20,19 @@ use rand::Rng;
 /// Tolerance on the sum of the outgoing probabilities of each (s, a).
 pub const PROB_TOLERANCE: f64 = 1e-9;
 
+/// Most states of a task (checked before anything is allocated for them).
+pub const MAX_STATES: usize = 1 << 24;
+
+/// Most action ids of a task.
+pub const MAX_ACTIONS: usize = 1 << 16;
+
+/// Most transitions of a task.
+pub const MAX_TRANSITIONS: usize = 1 << 25;
+
+/// Largest reward magnitude: the solvers' tolerances (1e-10 on values) are absolute, and values
+/// sum rewards over many steps, so much larger rewards can neither converge nor stay finite.
+pub const MAX_ABS_REWARD: f64 = 1e6;
+
 /// Errors raised when an MDP (or a file describing one) is not valid.
 #[derive(Debug, thiserror::Error)]
 pub enum MdpError {

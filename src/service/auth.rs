@@ -144,7 +144,7 @@ pub fn authorize(
     if !requested.is_empty() && requested != student {
         return Err(AdviceError::PermissionDenied {
             token_student: student.to_string(),
-            requested: requested.to_string(),
+            requested: crate::text::truncate(requested, super::error::MAX_ECHOED),
         });
     }
     Ok(student.to_string())

@@ -66,9 +66,24 @@ pub enum AdviceError {
     /// The ledger failed to commit; nothing was charged.
     #[error("ledger failure, nothing was charged: {0}")]
     Ledger(String),
+    /// The ledger cannot record charges for now (a failed commit, being recovered); nothing was
+    /// charged.
+    #[error("{0}")]
+    LedgerUnavailable(String),
 }
 
+/// Most bytes of a client's string (a fingerprint, a student id) echoed back in an error.
+pub const MAX_ECHOED: usize = 128;
+
+/// Most bytes of a status message.
+const MAX_MESSAGE: usize = 2048;
+
 impl AdviceError {
+    /// The message sent to the client, at most a couple of KiB whatever the request held.
+    pub fn message(&self) -> String {
+        crate::text::truncate(&self.to_string(), MAX_MESSAGE)
+    }
+
     /// The gRPC status code of this error.
     pub fn code(&self) -> Code {
         match self {
@@ -79,7 +94,7 @@ impl AdviceError {
                 Code::Unauthenticated
             }
             AdviceError::PermissionDenied { .. } => Code::PermissionDenied,
-            AdviceError::ShuttingDown => Code::Unavailable,
+            AdviceError::ShuttingDown | AdviceError::LedgerUnavailable(_) => Code::Unavailable,
             AdviceError::Ledger(_) => Code::Internal,
         }
     }
@@ -89,6 +104,7 @@ impl From<LedgerError> for AdviceError {
     fn from(e: LedgerError) -> Self {
         match e {
             LedgerError::Closed => AdviceError::ShuttingDown,
+            e @ LedgerError::Unavailable { .. } => AdviceError::LedgerUnavailable(e.to_string()),
             other => AdviceError::Ledger(other.to_string()),
         }
     }
@@ -97,7 +113,7 @@ impl From<LedgerError> for AdviceError {
 /// The one mapping from domain errors to gRPC statuses.
 impl From<AdviceError> for Status {
     fn from(e: AdviceError) -> Status {
-        Status::new(e.code(), e.to_string())
+        Status::new(e.code(), e.message())
     }
 }
 

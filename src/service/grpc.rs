@@ -29,7 +29,14 @@ enum Started {
 /// One query of a stream, in request order.
 enum Slot {
     Ready(AdviseResult),
-    Queued { student: String, state: u64, pending: Pending, start: Instant },
+    /// Holds a concurrency slot until it is answered.
+    Queued {
+        student: String,
+        state: u64,
+        pending: Pending,
+        start: Instant,
+        _slot: tokio::sync::OwnedSemaphorePermit,
+    },
     Fail(Status),
 }
 
@@ -40,9 +47,7 @@ fn to_result(r: Result<AdviseResponse, AdviceError>, state: u64) -> AdviseResult
     AdviseResult {
         result: Some(match r {
             Ok(a) => advise_result::Result::Advice(a),
-            Err(e) => {
-                advise_result::Result::Error(AdviseError { code: e.code() as i32, message: e.to_string(), state })
-            }
+            Err(e) => advise_result::Result::Error(AdviseError { code: e.code() as i32, message: e.message(), state }),
         }),
     }
 }
@@ -63,7 +68,7 @@ impl Inner {
         }
         if fingerprint != self.info.fingerprint {
             return Err(AdviceError::FingerprintMismatch {
-                got: fingerprint.to_string(),
+                got: crate::text::truncate(fingerprint, super::error::MAX_ECHOED),
                 expected: self.info.fingerprint.clone(),
                 task: self.info.task.clone(),
             });
@@ -146,9 +151,10 @@ impl Inner {
     fn stream_student(&self, token_student: Option<&str>, requested: &str) -> Result<String, AdviceError> {
         match token_student {
             Some(id) if requested.is_empty() || requested == id => Ok(id.to_string()),
-            Some(id) => {
-                Err(AdviceError::PermissionDenied { token_student: id.to_string(), requested: requested.to_string() })
-            }
+            Some(id) => Err(AdviceError::PermissionDenied {
+                token_student: id.to_string(),
+                requested: crate::text::truncate(requested, super::error::MAX_ECHOED),
+            }),
             None => {
                 super::auth::check_student_id(requested).map_err(AdviceError::InvalidRequest)?;
                 Ok(requested.to_string())
@@ -316,7 +322,6 @@ impl Teacher for GrpcTeacher {
         request: Request<Streaming<AdviseRequest>>,
     ) -> Result<Response<Self::AdviseStreamStream>, Status> {
         let inner = self.inner.clone();
-        let slot = inner.slots.clone().acquire_owned().await.map_err(|_| Status::from(AdviceError::ShuttingDown))?;
         let (metadata, _, mut incoming) = request.into_parts();
         let token_student = match &inner.tokens {
             Some(t) => Some(authorize(Some(t), &metadata, "").inspect_err(|e| inner.metrics.error(e.code()))?),
@@ -328,11 +333,22 @@ impl Teacher for GrpcTeacher {
         // Read queries, answer or queue each, and pass them on in order.
         let reader = inner.clone();
         let mut stopping = inner.stopping.subscribe();
+        let idle = inner.limits.stream_idle_timeout;
         tokio::spawn(async move {
-            let _slot = slot;
             loop {
+                // Waiting for the next query holds no concurrency slot; a stream silent for the
+                // idle timeout is closed.
                 let msg = tokio::select! {
-                    m = incoming.message() => m,
+                    m = tokio::time::timeout(idle, incoming.message()) => match m {
+                        Ok(m) => m,
+                        Err(_) => {
+                            let status = Status::deadline_exceeded(format!(
+                                "no query on this AdviseStream for {idle:?}: stream closed (open a new one when needed)"
+                            ));
+                            let _ = order_tx.send(Slot::Fail(status)).await;
+                            break;
+                        }
+                    },
                     _ = async { drop(stopping.wait_for(|&v| v).await) } => {
                         let _ = order_tx.send(Slot::Fail(AdviceError::ShuttingDown.into())).await;
                         break;
@@ -345,6 +361,10 @@ impl Teacher for GrpcTeacher {
                         let _ = order_tx.send(Slot::Fail(status)).await;
                         break;
                     }
+                };
+                let Ok(slot) = reader.slots.clone().acquire_owned().await else {
+                    let _ = order_tx.send(Slot::Fail(AdviceError::ShuttingDown.into())).await;
+                    break;
                 };
                 let start = Instant::now();
                 reader.metrics.queries.fetch_add(1, Ordering::Relaxed);
@@ -360,7 +380,9 @@ impl Teacher for GrpcTeacher {
                         reader.metrics.observe(Rpc::AdviseStream, start.elapsed());
                         Slot::Ready(to_result(r, state))
                     }
-                    Ok((student, Started::Queued(pending))) => Slot::Queued { student, state, pending, start },
+                    Ok((student, Started::Queued(pending))) => {
+                        Slot::Queued { student, state, pending, start, _slot: slot }
+                    }
                     Err(e) => {
                         let r = Err(e);
                         reader.count(&r);
@@ -379,7 +401,7 @@ impl Teacher for GrpcTeacher {
             while let Some(slot) = order_rx.recv().await {
                 let item = match slot {
                     Slot::Ready(r) => Ok(r),
-                    Slot::Queued { student, state, pending, start } => {
+                    Slot::Queued { student, state, pending, start, _slot } => {
                         let r = writer.finish(&student, state, pending).await;
                         writer.count(&r);
                         writer.metrics.observe(Rpc::AdviseStream, start.elapsed());

@@ -123,10 +123,19 @@ pub struct Limits {
     pub max_message_bytes: usize,
     /// Most states in one `AdviseBatch`.
     pub max_batch: usize,
-    /// Most `Teacher` RPCs handled at once over all connections (more wait for a slot).
+    /// Most `Teacher` requests handled at once over all connections (more wait for a slot). A
+    /// unary call holds a slot while it runs; an `AdviseStream` holds one per query it is
+    /// answering, never while it waits for the client's next query.
     pub concurrency: usize,
     /// Most concurrent HTTP/2 streams per connection.
     pub max_streams_per_connection: u32,
+    /// An `AdviseStream` that sends no query for this long is closed (DEADLINE_EXCEEDED).
+    pub stream_idle_timeout: Duration,
+    /// HTTP/2 keepalive: ping an idle connection this often, and drop it when a ping is not
+    /// answered within [`Limits::keepalive_timeout`].
+    pub keepalive_interval: Duration,
+    /// How long a keepalive ping may go unanswered.
+    pub keepalive_timeout: Duration,
     /// Requests taking longer are answered DEADLINE_EXCEEDED (a charge already decided still
     /// lands; a retry is then free).
     pub request_timeout: Duration,
@@ -142,6 +151,9 @@ impl Default for Limits {
             max_batch: 16384,
             concurrency: 1024,
             max_streams_per_connection: 256,
+            stream_idle_timeout: Duration::from_secs(60),
+            keepalive_interval: Duration::from_secs(30),
+            keepalive_timeout: Duration::from_secs(20),
             request_timeout: Duration::from_secs(30),
             shutdown_grace: Duration::from_secs(10),
         }
@@ -248,13 +260,20 @@ impl Teacher {
             server_tls(tls)?;
         }
         let limits = config.limits;
-        if limits.max_batch == 0 || limits.concurrency == 0 || limits.max_message_bytes < 1024 {
+        if limits.max_batch == 0
+            || limits.concurrency == 0
+            || limits.max_message_bytes < 1024
+            || limits.max_streams_per_connection == 0
+            || limits.stream_idle_timeout.is_zero()
+            || limits.keepalive_interval.is_zero()
+            || limits.keepalive_timeout.is_zero()
+        {
             return Err(ServeError::Config(format!(
-                "limits: max_batch and concurrency must be positive and max_message_bytes at least 1024 (got {limits:?})"
+                "limits: max_batch, concurrency, max_streams_per_connection and the stream and keepalive times must be positive and max_message_bytes at least 1024 (got {limits:?})"
             )));
         }
         let meta = LedgerMeta { fingerprint: info.fingerprint.clone(), policy: info.policy.clone() };
-        let ledger = Ledger::open(&config.ledger, &meta, budget, config.ledger_options)?;
+        let ledger = Ledger::open(&config.ledger, &meta, budget, config.ledger_options.clone())?;
         tracing::info!(
             task = %info.task, fingerprint = %info.fingerprint, states = info.n_states, policy = %info.policy,
             budget, ledger = %config.ledger.display(), students = ledger.students(), "teacher ready"
@@ -306,6 +325,32 @@ impl Teacher {
         let addr = listener.local_addr().map_err(|source| ServeError::Io { context: "listener".into(), source })?;
         let (health, health_service) = tonic_health::server::health_reporter();
         health.set_serving::<TeacherServer<grpc::GrpcTeacher>>().await;
+        // NOT_SERVING while the ledger cannot record charges (after a failed commit, until its
+        // writer has recovered), and from the shutdown signal on.
+        let health_follower = {
+            let health = health.clone();
+            let mut ledger_health = inner.ledger.health();
+            let mut stopping = inner.stopping.subscribe();
+            tokio::spawn(async move {
+                loop {
+                    let ok = *ledger_health.borrow_and_update();
+                    if *stopping.borrow() {
+                        break;
+                    }
+                    if ok {
+                        health.set_serving::<TeacherServer<grpc::GrpcTeacher>>().await;
+                    } else {
+                        tracing::warn!("health: NOT_SERVING while the ledger cannot record charges");
+                        health.set_not_serving::<TeacherServer<grpc::GrpcTeacher>>().await;
+                    }
+                    tokio::select! {
+                        r = ledger_health.changed() => if r.is_err() { break },
+                        _ = stopping.wait_for(|&v| v) => break,
+                    }
+                }
+                health.set_not_serving::<TeacherServer<grpc::GrpcTeacher>>().await;
+            })
+        };
         let reflection = || {
             tonic_reflection::server::Builder::configure()
                 .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
@@ -321,6 +366,9 @@ impl Teacher {
 
         let mut builder = Server::builder()
             .max_concurrent_streams(limits.max_streams_per_connection)
+            .http2_keepalive_interval(Some(limits.keepalive_interval))
+            .http2_keepalive_timeout(Some(limits.keepalive_timeout))
+            .tcp_keepalive(Some(limits.keepalive_interval))
             .timeout(limits.request_timeout)
             .trace_fn(|req| tracing::debug_span!("grpc", path = %req.uri().path()));
         if let Some(tls) = &inner.tls {
@@ -396,6 +444,7 @@ impl Teacher {
                 servers.await
             }
         };
+        health_follower.abort();
         // Every request is answered or dropped; let the writer finish what it accepted.
         inner.ledger.close_async().await;
         tracing::info!(%addr, "teacher stopped; ledger closed");

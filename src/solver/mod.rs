@@ -268,6 +268,11 @@ pub fn solve(m: &Mdp, opts: &SolveOptions) -> Result<Solution, SolverError> {
     let bias: Vec<f64> = u.iter().map(|x| opts.tau * (x - min)).collect();
     let span = bias.iter().copied().fold(0.0, f64::max);
     let q: Vec<f64> = (0..m.n_pairs()).map(|p| m.pair_reward(p) + m.expect(p, &bias) - gain).collect();
+    if !gain.is_finite() || !span.is_finite() || q.iter().any(|x| !x.is_finite()) {
+        return Err(SolverError::Invalid(format!(
+            "the values are not finite (gain {gain}, span {span}): the task's rewards are too large to solve"
+        )));
+    }
     let policy = greedy(m, &q);
     Ok(Solution { gain, bias, span, q, policy, sweeps })
 }
@@ -286,7 +291,9 @@ fn pick(m: &Mdp, q: &[f64], sign: f64) -> Vec<usize> {
     (0..m.n_states())
         .map(|s| {
             let best = m.pairs(s).map(|p| sign * q[p]).fold(f64::NEG_INFINITY, f64::max);
-            let p = m.pairs(s).find(|&p| sign * q[p] >= best - TIE_TOLERANCE).expect("every state has an action");
+            // Every state has a pair (the builder checks); with non-finite values none compares,
+            // and the first is taken (the solver refuses such values before they get here).
+            let p = m.pairs(s).find(|&p| sign * q[p] >= best - TIE_TOLERANCE).unwrap_or(m.state_pairs[s]);
             m.pair_action(p)
         })
         .collect()

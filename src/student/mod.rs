@@ -58,6 +58,9 @@ pub enum StudentError {
         /// What differs.
         message: String,
     },
+    /// The student id would be refused by every teacher.
+    #[error("student id {0}")]
+    StudentId(String),
     /// The output folder already holds a run and `resume` was not asked for.
     #[error("{0}: the output folder already holds a run's checkpoint; pass --resume to continue it, or choose another --out")]
     Exists(String),
@@ -225,6 +228,12 @@ pub async fn run<H>(config: StudentConfig, mut on_iteration: H) -> Result<Studen
 where
     H: FnMut(&Status) + Send + 'static,
 {
+    // Every teacher would refuse an invalid id (with tokens an empty one defers to the token).
+    let id = &config.remote.student_id;
+    if config.remote.token.is_none() || !id.is_empty() {
+        crate::service::auth::check_student_id(id)
+            .map_err(|e| StudentError::StudentId(e.trim_start_matches("student_id ").to_string()))?;
+    }
     let mut args = config.learner.clone();
     args.trials = 1;
     args.teachers = "optimal:1".into();
