@@ -239,7 +239,7 @@ fn main() {
     // `error: ...` with its causes, and no backtrace even under RUST_BACKTRACE=1: an input
     // error is not a crash.
     if let Err(e) = try_main() {
-        eprintln!("error: {e:#}");
+        eprintln!("error: {}", policy_advice::text::error_chain(e.as_ref()));
         std::process::exit(1);
     }
 }

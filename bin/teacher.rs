@@ -246,7 +246,7 @@ fn main() {
         Command::Health(args) => runtime().and_then(|rt| rt.block_on(health(args))),
     };
     if let Err(e) = result {
-        eprintln!("error: {e:#}");
+        eprintln!("error: {}", policy_advice::text::error_chain(e.as_ref()));
         std::process::exit(1);
     }
 }

@@ -39,6 +39,24 @@ where
     s
 }
 
+/// An error and its sources, joined with ": ", each cause printed once: many errors show their
+/// source in their own message ("{path}: {source}") and also return it from `source()`, so a
+/// source whose text is already shown is skipped. The one printer of error chains (the binaries'
+/// `error: ...` line, transport errors).
+pub fn error_chain(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut s = e.to_string();
+    let mut source = e.source();
+    while let Some(inner) = source {
+        let text = inner.to_string();
+        if !s.contains(&text) {
+            s.push_str(": ");
+            s.push_str(&text);
+        }
+        source = inner.source();
+    }
+    s
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -463,20 +463,7 @@ fn server_tls(tls: &TlsPem) -> Result<ServerTlsConfig, ServeError> {
     Ok(config)
 }
 
-/// An error and its sources, joined with ": ".
-pub fn error_chain(e: &dyn std::error::Error) -> String {
-    let mut s = e.to_string();
-    let mut source = e.source();
-    while let Some(inner) = source {
-        let text = inner.to_string();
-        if !s.contains(&text) {
-            s.push_str(": ");
-            s.push_str(&text);
-        }
-        source = inner.source();
-    }
-    s
-}
+pub use crate::text::error_chain;
 
 /// Open a teacher from `config` and serve it on `listener` (no metrics endpoint) until
 /// `shutdown` resolves. The one-call entry point for tests and embedders; `bin/teacher.rs` uses
