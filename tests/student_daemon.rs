@@ -199,15 +199,17 @@ impl Drop for TeacherProcess {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn three_of_ten_teachers_killed_mid_run() {
     let dir = tempfile::tempdir().unwrap();
-    // Block Dude has 781 states, so the student keeps meeting new states (and asking) all run.
+    // A random MDP of 2,000 states, so the student keeps meeting new states (and asking) all run
+    // (on Block Dude's 781 states a student that follows the advice stops meeting new ones).
+    let domain = "random-mdp:states=2000,actions=4,successors=5,seed=1";
     let procs: Vec<TeacherProcess> =
-        (0..10).map(|i| TeacherProcess::spawn("block-dude", &dir.path().join(format!("t{i}.redb")))).collect();
+        (0..10).map(|i| TeacherProcess::spawn(domain, &dir.path().join(format!("t{i}.redb")))).collect();
     let addrs: Vec<String> = procs.iter().map(|p| p.addr.clone()).collect();
     let procs = Arc::new(Mutex::new(procs));
     let votes_at_kill = Arc::new(Mutex::new(Vec::new()));
     let held = Arc::new(Mutex::new(Vec::new()));
     let (p, v, h) = (Arc::clone(&procs), Arc::clone(&votes_at_kill), Arc::clone(&held));
-    let mut args = learner("block-dude", 4);
+    let mut args = learner(domain, 4);
     args.learner.iterations = 8;
     args.learner.beta = "const:0.5".into();
     let report = student::run(config(args, &addrs, &dir.path().join("out"), false), move |s| {
@@ -336,5 +338,63 @@ async fn status_endpoint_reports_progress() {
     assert_eq!(v["teachers_alive"], 2);
     assert_eq!(v["votes"].as_array().unwrap().len(), 2);
     assert!(report.status.done);
+    teachers.stop().await;
+}
+
+/// With early close (the default) the two live teachers decide every round before the killed
+/// one's retries end; its cut-short queries must still count as failures.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_teacher_is_reported_failed_with_early_close() {
+    let dir = tempfile::tempdir().unwrap();
+    // A random MDP of 2,000 states: the student keeps meeting new states (and asking) all run.
+    let domain = "random-mdp:states=2000,actions=4,successors=5,seed=1";
+    let procs: Vec<TeacherProcess> =
+        (0..3).map(|i| TeacherProcess::spawn(domain, &dir.path().join(format!("t{i}.redb")))).collect();
+    let addrs: Vec<String> = procs.iter().map(|p| p.addr.clone()).collect();
+    let procs = Arc::new(Mutex::new(procs));
+    let held = Arc::new(Mutex::new(Vec::new()));
+    let (p, h) = (Arc::clone(&procs), Arc::clone(&held));
+    let mut args = learner(domain, 4);
+    args.learner.iterations = 6;
+    args.learner.beta = "const:0.5".into();
+    let report = student::run(config(args, &addrs, &dir.path().join("out"), true), move |s| {
+        if s.iteration == 1 {
+            let mut procs = p.lock().unwrap();
+            let t = &mut procs[0];
+            t.child.kill().unwrap(); // SIGKILL
+            t.child.wait().unwrap();
+            let addr = t.addr.strip_prefix("http://").unwrap().parse().unwrap();
+            h.lock().unwrap().push(hold_port(addr));
+        }
+    })
+    .await
+    .unwrap();
+    assert_eq!(report.records.len(), 6);
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("out/summary.json")).unwrap()).unwrap();
+    let killed = &summary["teachers"][0];
+    assert_eq!(killed["alive"], false, "{killed}");
+    assert!(killed["failures"].as_u64().unwrap() > 0, "{killed}");
+    assert_eq!(summary["teachers_alive"], 2, "{summary}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_empty_student_id_is_refused_up_front() {
+    let dir = tempfile::tempdir().unwrap();
+    let teachers = Teachers::start(1, "combination-lock", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
+    for id in ["", "a\u{7}b"] {
+        let mut cfg = config(learner("combination-lock", 5), &teachers.addrs, &dir.path().join("out"), true);
+        cfg.remote.student_id = id.into();
+        let e = student::run(cfg, |_| {}).await.expect_err("refused");
+        assert!(matches!(e, StudentError::StudentId(_)), "{e}");
+        assert!(!dir.path().join("out/summary.json").exists());
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_student"))
+        .args(["run", "--domain", "combination-lock", "--student-id", "", "--teacher", &teachers.addrs[0], "--out"])
+        .arg(dir.path().join("cli"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("student id"), "{}", String::from_utf8_lossy(&out.stderr));
     teachers.stop().await;
 }

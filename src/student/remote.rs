@@ -599,10 +599,13 @@ impl RemoteAdvisor {
 
     /// Query one teacher for `state`, retrying UNAVAILABLE with backoff (the round's deadline
     /// bounds it). A teacher not yet verified is described first; its new client comes back.
+    /// The latest transport failure of a query still retrying goes to `failed`, so that a query
+    /// cancelled by early close (or the deadline) still counts its teacher's failure.
     fn query(
         &self,
         i: usize,
         state: usize,
+        failed: Arc<std::sync::Mutex<Option<String>>>,
     ) -> impl std::future::Future<Output = (usize, Option<(Client, String)>, Outcome)> {
         let needs_describe = !self.teachers[i].status.verified;
         let describe = needs_describe.then(|| self.describe(i));
@@ -636,7 +639,9 @@ impl RemoteAdvisor {
                         code if is_refusal(code) => {
                             return (i, described, Outcome::Refused(format!("{code}: {}", s.message())))
                         }
-                        _ if attempt < retries => {
+                        code if attempt < retries => {
+                            *failed.lock().unwrap_or_else(|p| p.into_inner()) =
+                                Some(format!("{code}: {}", crate::text::truncate(s.message(), 300)));
                             attempt += 1;
                             tokio::time::sleep(delay).await;
                             delay *= 2;
@@ -667,7 +672,9 @@ impl RemoteAdvisor {
                 asked.push(i);
             }
         }
-        let mut pending: FuturesUnordered<_> = asked.into_iter().map(|i| self.query(i, state)).collect();
+        let failed: Vec<Arc<std::sync::Mutex<Option<String>>>> = (0..n).map(|_| Arc::default()).collect();
+        let mut pending: FuturesUnordered<_> =
+            asked.into_iter().map(|i| self.query(i, state, Arc::clone(&failed[i]))).collect();
         let deadline = now + self.options.deadline;
         let mut votes: HashMap<usize, usize> = HashMap::new();
         let mut outstanding = pending.len();
@@ -692,6 +699,14 @@ impl RemoteAdvisor {
         }
         let timed_out = Instant::now() >= deadline;
         drop(pending);
+        // A query cut short while it was retrying a transport failure: its teacher failed.
+        for (i, f) in failed.iter().enumerate() {
+            if replies[i].is_none() && !outcomes.iter().any(|(j, _)| *j == i) {
+                if let Some(message) = f.lock().unwrap_or_else(|p| p.into_inner()).take() {
+                    outcomes.push((i, Outcome::Failed(format!("{message} (then cut short while retrying)"))));
+                }
+            }
+        }
         for (i, outcome) in outcomes {
             let t = &mut self.teachers[i];
             replies[i] = Some(match outcome {
