@@ -231,6 +231,28 @@ impl GrandTeacher {
         &self.config
     }
 
+    /// Whether this grand teacher can belong to task `mdp` (for checkpoints): one entry per state,
+    /// every cached advice an action available in its state.
+    pub fn check(&self, mdp: &Mdp) -> Result<(), String> {
+        if self.entries.len() != mdp.n_states() || self.config.quorum == 0 {
+            return Err(format!("the grand teacher has {} states, the task {}", self.entries.len(), mdp.n_states()));
+        }
+        for (s, e) in self.entries.iter().enumerate() {
+            if let Entry::Advice(a) = e {
+                if mdp.pair_of(s, *a).is_none() {
+                    return Err(format!("the grand teacher advises action {a} in state {s}, which has no such action"));
+                }
+            }
+        }
+        if let Some((&s, _)) = self.answered.iter().find(|(&s, _)| s >= mdp.n_states()) {
+            return Err(format!("the grand teacher has answers for state {s}, which the task does not have"));
+        }
+        if self.answered.values().flatten().any(|&t| t >= self.counters.len()) {
+            return Err("the grand teacher has answers from a teacher it does not count".into());
+        }
+        Ok(())
+    }
+
     /// The cached advice for `state`, if any (never queries).
     pub fn advice(&self, state: usize) -> Option<usize> {
         match self.entries.get(state) {

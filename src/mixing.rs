@@ -92,6 +92,9 @@ pub enum MixingError {
     /// Every iteration has been run.
     #[error("the run is complete ({0} iterations)")]
     Done(usize),
+    /// A checkpoint's state does not fit the task or is inconsistent.
+    #[error("checkpoint does not fit the task: {0}")]
+    Inconsistent(String),
     /// A checkpoint could not be read.
     #[error("checkpoint: {0}")]
     Checkpoint(#[from] serde_json::Error),
@@ -354,6 +357,54 @@ pub struct MixingState {
     records: Vec<IterationRecord>,
 }
 
+impl MixingState {
+    /// Whether this state can belong to a run on `mdp`: every part shaped like the task, every
+    /// action and pair in range, counters and the curve consistent with each other.
+    fn check(&self, mdp: &Mdp) -> Result<(), String> {
+        self.learner.check(mdp)?;
+        self.episodes.check(self.learner.counts())?;
+        if let Some(g) = &self.grand {
+            g.check(mdp)?;
+        }
+        if self.state >= mdp.n_states() {
+            return Err(format!("the current state {} is not a state of the task", self.state));
+        }
+        if self.completed > self.config.iterations || self.records.len() != self.completed {
+            return Err(format!(
+                "{} iterations completed of {}, with {} records",
+                self.completed,
+                self.config.iterations,
+                self.records.len()
+            ));
+        }
+        let (mut steps, mut reward) = (0u64, 0.0f64);
+        for (k, r) in self.records.iter().enumerate() {
+            steps = steps.checked_add(r.steps).ok_or("steps overflow")?;
+            reward += r.total_reward;
+            let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * (1.0 + a.abs().max(b.abs()));
+            if r.iteration != k + 1 || r.cumulative_steps != steps || !close(r.cumulative_reward, reward) {
+                return Err(format!(
+                    "the record of iteration {} does not follow from the ones before (iteration {}, {} steps, reward {} where {steps} and {reward} were expected)",
+                    k + 1,
+                    r.iteration,
+                    r.cumulative_steps,
+                    r.cumulative_reward
+                ));
+            }
+            if !(0.0..=1.0).contains(&r.beta) || r.advised_steps > r.steps {
+                return Err(format!("the record of iteration {} is out of range", k + 1));
+            }
+        }
+        let last = self.records.last();
+        if self.cumulative_steps != last.map_or(0, |r| r.cumulative_steps)
+            || self.cumulative_reward.to_bits() != last.map_or(0.0f64, |r| r.cumulative_reward).to_bits()
+        {
+            return Err("the run's totals differ from its last record".into());
+        }
+        Ok(())
+    }
+}
+
 /// A mixing run on one task, steppable one iteration at a time.
 #[derive(Clone, Debug)]
 pub struct MixingRun {
@@ -391,6 +442,7 @@ impl MixingRun {
             return Err(MixingError::Fingerprint { checkpoint: state.fingerprint, task: mdp.fingerprint().into() });
         }
         state.config.validate()?;
+        state.check(&mdp).map_err(MixingError::Inconsistent)?;
         Ok(MixingRun { mdp, st: state })
     }
 

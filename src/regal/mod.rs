@@ -236,6 +236,41 @@ impl Counts {
     pub fn pairs_tried(&self) -> usize {
         self.n.iter().filter(|&&n| n > 0).count()
     }
+
+    /// Whether these counts can belong to task `mdp` (for checkpoints): one entry per pair,
+    /// successors that are states, counts that add up.
+    pub fn check(&self, mdp: &Mdp) -> Result<(), String> {
+        let p = mdp.n_pairs();
+        if self.n.len() != p || self.successors.len() != p || self.reward_sum.len() != p {
+            return Err(format!("counts cover {} pairs, the task has {p}", self.n.len()));
+        }
+        let mut total = 0u64;
+        for (pair, (&n, succ)) in self.n.iter().zip(&self.successors).enumerate() {
+            let mut sum = 0u64;
+            for w in succ.windows(2) {
+                if w[0].0 >= w[1].0 {
+                    return Err(format!("counts of pair {pair}: successors are not in increasing order"));
+                }
+            }
+            for &(next, c) in succ {
+                if next as usize >= mdp.n_states() || c == 0 {
+                    return Err(format!("counts of pair {pair}: successor {next} (count {c}) is not valid"));
+                }
+                sum = sum.checked_add(c).ok_or("counts overflow")?;
+            }
+            if sum != n {
+                return Err(format!("counts of pair {pair}: {n} visits but {sum} recorded transitions"));
+            }
+            if !self.reward_sum[pair].is_finite() {
+                return Err(format!("counts of pair {pair}: reward sum is not finite"));
+            }
+            total = total.checked_add(n).ok_or("counts overflow")?;
+        }
+        if total != self.total {
+            return Err(format!("counts: {} steps recorded but the pairs hold {total}", self.total));
+        }
+        Ok(())
+    }
 }
 
 /// The action choice in one state: the optimistic pair with probability `weight`, else the
@@ -330,6 +365,27 @@ pub struct StochasticPolicy {
 }
 
 impl StochasticPolicy {
+    /// Whether this policy can belong to task `mdp` (for checkpoints): a choice per state among
+    /// its own pairs, weights in [0, 1], tie sets of the state's own pairs.
+    pub fn check(&self, mdp: &Mdp) -> Result<(), String> {
+        if self.choices.len() != mdp.n_states() {
+            return Err(format!("the policy has {} states, the task {}", self.choices.len(), mdp.n_states()));
+        }
+        if !self.ties.fits(mdp.n_states(), mdp.n_pairs()) {
+            return Err("the policy's tie sets do not fit the task".into());
+        }
+        for (s, c) in self.choices.iter().enumerate() {
+            let own = mdp.pairs(s);
+            if !own.contains(&c.optimistic) || !own.contains(&c.pessimistic) || !(0.0..=1.0).contains(&c.weight) {
+                return Err(format!("the policy's choice in state {s} is not one of its actions"));
+            }
+            if self.ties.of(s).iter().any(|&p| !own.contains(&(p as usize))) {
+                return Err(format!("the policy's tie set of state {s} holds another state's pair"));
+            }
+        }
+        Ok(())
+    }
+
     /// A policy with the tie sets `ties` (built by the planner).
     pub fn with_ties(choices: Vec<Choice>, ties: Ties) -> Self {
         StochasticPolicy { choices, ties: ties.compact() }
@@ -428,6 +484,17 @@ impl EpisodeRule {
     pub fn episodes(&self) -> u64 {
         self.episodes
     }
+
+    /// Whether this rule fits `counts` (for checkpoints).
+    pub fn check(&self, counts: &Counts) -> Result<(), String> {
+        if self.start.len() != counts.n.len() || self.episodes == 0 {
+            return Err("the episode rule does not fit the counts".into());
+        }
+        if self.start.iter().zip(&counts.n).any(|(s, n)| s > n) {
+            return Err("the episode rule starts beyond the counts".into());
+        }
+        Ok(())
+    }
 }
 
 /// REGAL.C as a learner: its data, its planner and its current policy. Before the first plan
@@ -443,6 +510,16 @@ pub struct RegalLearner {
 }
 
 impl RegalLearner {
+    /// Whether this learner can belong to task `mdp` (for checkpoints).
+    pub fn check(&self, mdp: &Mdp) -> Result<(), String> {
+        self.config.validate().map_err(|e| e.to_string())?;
+        self.counts.check(mdp)?;
+        if let Some(p) = &self.policy {
+            p.check(mdp)?;
+        }
+        self.planner.check(mdp)
+    }
+
     /// A learner with no data for task `mdp`.
     pub fn new(mdp: &Mdp, config: RegalConfig) -> Result<Self, RegalError> {
         config.validate()?;

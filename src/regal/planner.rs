@@ -137,6 +137,14 @@ pub fn reward_radius(n_states: usize, n_actions: usize, t: u64, delta: f64, n: u
 }
 
 impl Planner {
+    /// Whether the warm-start values fit task `mdp` (for checkpoints).
+    pub fn check(&self, mdp: &Mdp) -> Result<(), String> {
+        if !(self.u.is_empty() || self.u.len() == mdp.n_states()) || self.u.iter().any(|x| !x.is_finite()) {
+            return Err("the planner's values do not fit the task".into());
+        }
+        Ok(())
+    }
+
     /// A planner with no warm start.
     pub fn new() -> Self {
         Planner::default()

@@ -25,8 +25,19 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
-/// Version of the checkpoint format.
-const CHECKPOINT_VERSION: u32 = 1;
+/// Version of the checkpoint format (2: with a checksum).
+const CHECKPOINT_VERSION: u32 = 2;
+
+/// The checksum of a checkpoint: SHA-256 over its run key, teachers and run state.
+fn checksum(key: &str, teachers: &[String], run: &str) -> String {
+    use sha2::Digest;
+    let mut h = sha2::Sha256::new();
+    for part in [key, &teachers.join("\n"), run] {
+        h.update((part.len() as u64).to_le_bytes());
+        h.update(part.as_bytes());
+    }
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
 
 /// Errors of the student daemon.
 #[derive(Debug, thiserror::Error)]
@@ -169,6 +180,9 @@ struct Checkpoint {
     /// discovered teacher its old slot back.
     #[serde(default)]
     teachers: Vec<String>,
+    /// [`checksum`] of the fields above.
+    #[serde(default)]
+    checksum: String,
 }
 
 /// A label for the teacher group from what the teachers said about themselves:
@@ -252,18 +266,32 @@ where
         let shown = checkpoint_path.display().to_string();
         let text = std::fs::read_to_string(&checkpoint_path)
             .map_err(|e| StudentError::File { path: shown.clone(), message: e.to_string() })?;
-        let cp: Checkpoint = serde_json::from_str(&text)
-            .map_err(|e| StudentError::File { path: shown.clone(), message: format!("not a checkpoint: {e}") })?;
+        let cp: Checkpoint = serde_json::from_str(&text).map_err(|e| StudentError::File {
+            path: shown.clone(),
+            message: format!("not a checkpoint: {}", crate::text::truncate(&e.to_string(), 300)),
+        })?;
         if cp.version != CHECKPOINT_VERSION {
-            return Err(StudentError::Checkpoint { path: shown, message: format!("format version {}", cp.version) });
+            return Err(StudentError::Checkpoint {
+                path: shown,
+                message: format!("format version {}, this student writes {CHECKPOINT_VERSION}", cp.version),
+            });
+        }
+        if cp.checksum != checksum(&cp.key, &cp.teachers, cp.run.get()) {
+            return Err(StudentError::File {
+                path: shown,
+                message: "the checkpoint is damaged (its checksum does not match its contents)".into(),
+            });
         }
         if cp.key != key {
             return Err(StudentError::Checkpoint {
                 path: shown,
-                message: format!("it has {}, this run has {key}", cp.key),
+                message: format!("it has {}, this run has {key}", crate::text::truncate(&cp.key, 300)),
             });
         }
-        let run = MixingRun::from_json(Arc::clone(&mdp), cp.run.get())?;
+        let run = MixingRun::from_json(Arc::clone(&mdp), cp.run.get()).map_err(|e| StudentError::File {
+            path: shown.clone(),
+            message: crate::text::truncate(&e.to_string(), 400),
+        })?;
         known_teachers = cp.teachers;
         tracing::info!(iterations_done = run.iterations_done(), "resuming from checkpoint");
         run
@@ -323,11 +351,14 @@ where
                 tracing::info!(added = ?change.added, dropped = ?change.dropped, returned = ?change.returned, "teachers changed");
             }
             let record = run.run_iteration(&mut advisor as &mut dyn Advisor)?;
+            let state = run.to_json();
+            let teachers = advisor.labels();
             let cp = Checkpoint {
                 version: CHECKPOINT_VERSION,
+                checksum: checksum(&key, &teachers, &state),
                 key: key.clone(),
-                run: serde_json::value::RawValue::from_string(run.to_json()).expect("the run state is JSON"),
-                teachers: advisor.labels(),
+                run: serde_json::value::RawValue::from_string(state).expect("the run state is JSON"),
+                teachers,
             };
             write_atomic(&checkpoint_path, &serde_json::to_string(&cp).expect("checkpoints serialise"))?;
             csv = write_curve(&exp, &run, &out)?;
