@@ -398,3 +398,23 @@ async fn an_empty_student_id_is_refused_up_front() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("student id"), "{}", String::from_utf8_lossy(&out.stderr));
     teachers.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_edited_checkpoint_is_refused_on_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let teachers = Teachers::start(1, "combination-lock", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
+    let out = dir.path().join("out");
+    let mut args = learner("combination-lock", 5);
+    args.learner.iterations = 2;
+    student::run(config(args.clone(), &teachers.addrs, &out, true), |_| {}).await.unwrap();
+    let path = out.join("checkpoint.json");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let at = text.rfind("\"state\":").unwrap() + "\"state\":".len();
+    let end = at + text[at..].find(',').unwrap();
+    std::fs::write(&path, format!("{}1000000{}", &text[..at], &text[end..])).unwrap();
+    let mut cfg = config(args, &teachers.addrs, &out, true);
+    cfg.resume = true;
+    let e = student::run(cfg, |_| {}).await.expect_err("an edited checkpoint is refused").to_string();
+    assert!(e.contains("checkpoint.json") && e.contains("checksum"), "{e}");
+    teachers.stop().await;
+}
