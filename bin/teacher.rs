@@ -42,7 +42,7 @@ enum Command {
         --ledger teacher-1.redb --budget states --metrics 127.0.0.1:9464\n\nOn startup it prints `listening on ADDR` \
         on stdout. SIGINT/SIGTERM stop it gracefully: in-flight charges finish and are durable."
     )]
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Ask a teacher for its action in one or more states (charged the first time).
     Ask(AskArgs),
     /// Show a student's budget: spent, left, total.
@@ -238,7 +238,7 @@ struct BenchArgs {
 fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Serve(args) => serve(args),
+        Command::Serve(args) => serve(*args),
         Command::Ask(args) => runtime().and_then(|rt| rt.block_on(ask(args))),
         Command::Budget(args) => runtime().and_then(|rt| rt.block_on(budget(args))),
         Command::Describe(args) => runtime().and_then(|rt| rt.block_on(describe(args))),

@@ -267,7 +267,7 @@ fn mutated_checkpoints_never_panic() {
                     // an edit left the settings small enough to run one quickly).
                     let config = &run.state().config;
                     if config.steps <= 10_000 && config.regal.max_sweeps <= 1_000_000 {
-                        let mut advisor = LocalAdvisor::new(&[policy.clone()], 7);
+                        let mut advisor = LocalAdvisor::new(std::slice::from_ref(&policy), 7);
                         no_panic("run_iteration", || run.run_iteration(&mut advisor))?.ok();
                     }
                 }
