@@ -77,7 +77,7 @@ fn declared_sizes_are_checked_before_allocating() {
         ("2^63", r#"{"states":9223372036854775808,"actions":1,"transitions":[]}"#, "states"),
         ("10^12", r#"{"states":1000000000000,"actions":1,"transitions":[]}"#, "states"),
         ("10^8 in 71 bytes", r#"{"states":100000000,"actions":1,"transitions":[[0,0,0,1]]}"#, "states"),
-        ("more states than transitions", r#"{"states":1000,"actions":1,"transitions":[[0,0,0,1]]}"#, "states"),
+        ("more states than transitions", r#"{"states":100000,"actions":1,"transitions":[[0,0,0,1]]}"#, "states"),
         ("actions", r#"{"states":1,"actions":18446744073709551615,"transitions":[[0,0,0,1]]}"#, "actions"),
     ] {
         let path = dir.path().join("t.json");

@@ -58,7 +58,8 @@ pub fn from_json_str(text: &str, default_name: &str) -> Result<Mdp, MdpError> {
             format!("{n_actions} actions, at most {} are supported", super::MAX_ACTIONS),
         ));
     }
-    if n_states > n_listed && obj.contains_key("transitions") {
+    // (Small files get the builder's more precise "state s: has no available action".)
+    if n_states > n_listed && n_states > 1 << 16 && obj.contains_key("transitions") {
         return Err(MdpError::entry(
             "states",
             format!(
