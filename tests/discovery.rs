@@ -173,15 +173,17 @@ fn student_config(args: RunArgs, answer: &Arc<Answer>, out: &Path, id: &str) -> 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn student_run_follows_teachers_appearing_and_vanishing() {
     let dir = tempfile::tempdir().unwrap();
-    let t = teachers(3, "block-dude", dir.path(), "t").await;
+    // A 2,000-state random MDP: the student meets new states (and asks) all run long (on Block
+    // Dude's 781 states a student following the advice stops meeting new ones).
+    let domain = "random-mdp:states=2000,actions=4,successors=5,seed=1";
+    let t = teachers(3, domain, dir.path(), "t").await;
     let answer = Arc::new(Answer::default());
     answer.set(&[t[0].addr, t[1].addr]);
     let addrs: Vec<SocketAddr> = t.iter().map(|r| r.addr).collect();
     let snapshot = Arc::new(Mutex::new(Vec::new()));
     let (a2, s2) = (answer.clone(), snapshot.clone());
-    // Block Dude has 781 states: the student meets new states (and asks) all run long.
     let report =
-        student::run(student_config(learner("block-dude", 3, 6), &answer, &dir.path().join("out"), "d3"), move |s| {
+        student::run(student_config(learner(domain, 3, 6), &answer, &dir.path().join("out"), "d3"), move |s| {
             if s.iteration == 2 {
                 // Applied at the next iteration boundary: t0 vanishes, t2 appears.
                 a2.set(&[addrs[1], addrs[2]]);

@@ -280,7 +280,7 @@ async fn partitions_and_slow_teachers_are_survived_across_namespaces() {
     for i in 0..TEACHERS {
         let args: Vec<String> = [
             "--domain",
-            "block-dude",
+            "random-mdp:states=2000,actions=4,successors=5,seed=1",
             "--listen",
             &format!("{}:50051", teacher_addr(i)),
             "--log",
@@ -318,7 +318,14 @@ async fn partitions_and_slow_teachers_are_survived_across_namespaces() {
     let out = dir.path().join("student");
     let mut student = tokio::process::Command::new("ip")
         .args(["netns", "exec", &format!("{prefix}-st"), env!("CARGO_BIN_EXE_student"), "run"])
-        .args(["--domain", "block-dude", "--teachers-dns", &format!("{NAME}:50051"), "--dns-interval-ms", "1000"])
+        .args([
+            "--domain",
+            "random-mdp:states=2000,actions=4,successors=5,seed=1",
+            "--teachers-dns",
+            &format!("{NAME}:50051"),
+            "--dns-interval-ms",
+            "1000",
+        ])
         .args(["--deadline-ms", "100", "--no-early-close", "--beta", "const:0.5", "--seed", "3"])
         .args(["--iterations", &ITERATIONS.to_string(), "--steps", "120", "--student-id", "netns-student"])
         .args(["--status", "127.0.0.1:7070", "--quiet", "--out"])
