@@ -222,6 +222,7 @@ fn guarded<T>(path: &str, f: impl FnOnce() -> Result<T, LedgerError>) -> Result<
             .map(|s| s.to_string())
             .or_else(|| panic.downcast_ref::<String>().cloned())
             .unwrap_or_else(|| "a panic in the storage layer".into());
+        let what = what.split_whitespace().collect::<Vec<_>>().join(" ");
         Err(LedgerError::Damaged { path: path.to_string(), message: format!("reading it failed: {}", cap(&what, 200)) })
     })
 }
