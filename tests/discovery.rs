@@ -154,9 +154,6 @@ fn learner(domain: &str, seed: u64, iterations: usize) -> RunArgs {
     args.seed = seed;
     args.learner.beta = "const:0.5".into();
     args.learner.iterations = iterations;
-    // Least-tried ties keep the student exploring, so it keeps meeting new states and asking;
-    // with advice-consistent ties it would stay on the optimal teachers' path.
-    args.learner.ties = policy_advice::regal::TieBreak::LeastTried;
     args.quiet = true;
     args
 }

@@ -327,8 +327,6 @@ async fn partitions_and_slow_teachers_are_survived_across_namespaces() {
             "1000",
         ])
         .args(["--deadline-ms", "100", "--no-early-close", "--beta", "const:0.5", "--seed", "3"])
-        // Least-tried ties keep the student exploring Block Dude, so it keeps asking all run.
-        .args(["--ties", "least-tried"])
         .args(["--iterations", &ITERATIONS.to_string(), "--steps", "120", "--student-id", "netns-student"])
         .args(["--status", "127.0.0.1:7070", "--quiet", "--out"])
         .arg(&out)

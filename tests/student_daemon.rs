@@ -212,9 +212,6 @@ async fn three_of_ten_teachers_killed_mid_run() {
     let mut args = learner(domain, 4);
     args.learner.iterations = 8;
     args.learner.beta = "const:0.5".into();
-    // Least-tried ties keep the student exploring; with advice-consistent ties it would follow
-    // the optimal teachers' 19-state path and ask no one after iteration 1.
-    args.learner.ties = policy_advice::regal::TieBreak::LeastTried;
     let report = student::run(config(args, &addrs, &dir.path().join("out"), false), move |s| {
         if s.iteration == 1 {
             let mut procs = p.lock().unwrap();
