@@ -189,6 +189,20 @@ impl TeacherProcess {
     }
 }
 
+impl TeacherProcess {
+    /// `n` teachers of `domain`, their ledgers `t<i>.redb` in `dir`.
+    fn spawn_many(domain: &str, n: usize, dir: &Path) -> Vec<TeacherProcess> {
+        (0..n).map(|i| TeacherProcess::spawn(domain, &dir.join(format!("t{i}.redb")))).collect()
+    }
+
+    /// SIGKILL the teacher, reap it and hold its port so that no parallel server can take it.
+    fn kill_and_hold(&mut self) -> tokio::net::TcpSocket {
+        self.child.kill().unwrap();
+        self.child.wait().unwrap();
+        hold_port(self.addr.strip_prefix("http://").unwrap().parse().unwrap())
+    }
+}
+
 impl Drop for TeacherProcess {
     fn drop(&mut self) {
         let _ = self.child.kill();
@@ -202,8 +216,7 @@ async fn three_of_ten_teachers_killed_mid_run() {
     // A random MDP of 2,000 states, so the student keeps meeting new states (and asking) all run
     // (on Block Dude's 781 states a student that follows the advice stops meeting new ones).
     let domain = "random-mdp:states=2000,actions=4,successors=5,seed=1";
-    let procs: Vec<TeacherProcess> =
-        (0..10).map(|i| TeacherProcess::spawn(domain, &dir.path().join(format!("t{i}.redb")))).collect();
+    let procs: Vec<TeacherProcess> = TeacherProcess::spawn_many(domain, 10, dir.path());
     let addrs: Vec<String> = procs.iter().map(|p| p.addr.clone()).collect();
     let procs = Arc::new(Mutex::new(procs));
     let votes_at_kill = Arc::new(Mutex::new(Vec::new()));
@@ -216,10 +229,7 @@ async fn three_of_ten_teachers_killed_mid_run() {
         if s.iteration == 1 {
             let mut procs = p.lock().unwrap();
             for t in procs.iter_mut().take(3) {
-                t.child.kill().unwrap(); // SIGKILL
-                t.child.wait().unwrap();
-                let addr = t.addr.strip_prefix("http://").unwrap().parse().unwrap();
-                h.lock().unwrap().push(hold_port(addr));
+                h.lock().unwrap().push(t.kill_and_hold());
             }
             *v.lock().unwrap() = s.votes.clone();
         }
@@ -351,8 +361,7 @@ async fn a_killed_teacher_is_reported_failed_with_early_close() {
     let dir = tempfile::tempdir().unwrap();
     // A random MDP of 2,000 states: the student keeps meeting new states (and asking) all run.
     let domain = "random-mdp:states=2000,actions=4,successors=5,seed=1";
-    let procs: Vec<TeacherProcess> =
-        (0..3).map(|i| TeacherProcess::spawn(domain, &dir.path().join(format!("t{i}.redb")))).collect();
+    let procs: Vec<TeacherProcess> = TeacherProcess::spawn_many(domain, 3, dir.path());
     let addrs: Vec<String> = procs.iter().map(|p| p.addr.clone()).collect();
     let procs = Arc::new(Mutex::new(procs));
     let held = Arc::new(Mutex::new(Vec::new()));
@@ -363,11 +372,7 @@ async fn a_killed_teacher_is_reported_failed_with_early_close() {
     let report = student::run(config(args, &addrs, &dir.path().join("out"), true), move |s| {
         if s.iteration == 1 {
             let mut procs = p.lock().unwrap();
-            let t = &mut procs[0];
-            t.child.kill().unwrap(); // SIGKILL
-            t.child.wait().unwrap();
-            let addr = t.addr.strip_prefix("http://").unwrap().parse().unwrap();
-            h.lock().unwrap().push(hold_port(addr));
+            h.lock().unwrap().push(procs[0].kill_and_hold());
         }
     })
     .await
