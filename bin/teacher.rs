@@ -380,6 +380,11 @@ fn positive_secs(v: f64, what: &str) -> Result<Duration> {
     }
 }
 
+/// A duration setting: the flag, else the file's value, else `default`.
+fn secs(flag: Option<f64>, file: Option<f64>, what: &str, default: Duration) -> Result<Duration> {
+    flag.or(file).map_or(Ok(default), |v| positive_secs(v, what))
+}
+
 /// The merged settings of `teacher serve`.
 struct Settings {
     config: TeacherConfig,
@@ -429,22 +434,20 @@ fn settings(args: ServeArgs) -> Result<Settings> {
             .max_streams_per_connection
             .or(file.max_streams_per_connection)
             .unwrap_or(d.max_streams_per_connection),
-        request_timeout: match args.request_timeout_secs.or(file.request_timeout_secs) {
-            Some(v) => positive_secs(v, "request timeout")?,
-            None => d.request_timeout,
-        },
-        shutdown_grace: match args.shutdown_grace_secs.or(file.shutdown_grace_secs) {
-            Some(v) => positive_secs(v, "shutdown grace")?,
-            None => d.shutdown_grace,
-        },
-        stream_idle_timeout: match args.stream_idle_timeout_secs.or(file.stream_idle_timeout_secs) {
-            Some(v) => positive_secs(v, "stream idle timeout")?,
-            None => d.stream_idle_timeout,
-        },
-        keepalive_interval: match args.keepalive_secs.or(file.keepalive_secs) {
-            Some(v) => positive_secs(v, "keepalive")?,
-            None => d.keepalive_interval,
-        },
+        request_timeout: secs(
+            args.request_timeout_secs,
+            file.request_timeout_secs,
+            "request timeout",
+            d.request_timeout,
+        )?,
+        shutdown_grace: secs(args.shutdown_grace_secs, file.shutdown_grace_secs, "shutdown grace", d.shutdown_grace)?,
+        stream_idle_timeout: secs(
+            args.stream_idle_timeout_secs,
+            file.stream_idle_timeout_secs,
+            "stream idle timeout",
+            d.stream_idle_timeout,
+        )?,
+        keepalive_interval: secs(args.keepalive_secs, file.keepalive_secs, "keepalive", d.keepalive_interval)?,
         keepalive_timeout: d.keepalive_timeout,
     };
     config.ledger_options.init = args.init;
