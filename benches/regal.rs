@@ -9,11 +9,11 @@
 //! `cargo bench --bench regal`; the figures are in docs/learning.md.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use policy_advice::baselines::regal::RegalRun;
-use policy_advice::baselines::{Horizon, Run};
-use policy_advice::domains;
-use policy_advice::regal::inner::rank_states;
-use policy_advice::regal::{l1_radius, Counts, Planner, RegalConfig};
+use policy_advice::learn::baselines::regal::RegalRun;
+use policy_advice::learn::baselines::{Horizon, Run};
+use policy_advice::learn::regal::inner::rank_states;
+use policy_advice::learn::regal::{l1_radius, Counts, Planner, RegalConfig};
+use policy_advice::task::domains;
 use std::hint::black_box;
 use std::sync::Arc;
 use std::time::Duration;

@@ -2,8 +2,8 @@
 //! domains and on a random sparse MDP with 2000 states, 4 actions and 5 successors per pair.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use policy_advice::domains;
-use policy_advice::solver::{solve, sweep, SolveOptions};
+use policy_advice::task::domains;
+use policy_advice::task::solver::{solve, sweep, SolveOptions};
 use std::hint::black_box;
 
 const TASKS: [&str; 4] =

@@ -3,11 +3,11 @@
 
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
-use policy_advice::domains;
-use policy_advice::evaluation::{self, manifest::Manifest};
-use policy_advice::mdp::{json, Mdp};
-use policy_advice::policies::{Policy, PolicyKind};
-use policy_advice::solver::{evaluate_deterministic, solve, SolveOptions};
+use policy_advice::lab::evaluation::{self, manifest::Manifest};
+use policy_advice::task::domains;
+use policy_advice::task::mdp::{json, Mdp};
+use policy_advice::task::policies::{Policy, PolicyKind};
+use policy_advice::task::solver::{evaluate_deterministic, solve, SolveOptions};
 use policy_advice::{out, outln};
 use std::path::PathBuf;
 
@@ -80,7 +80,7 @@ enum Command {
         out: Option<PathBuf>,
     },
     /// Run a learning experiment (the mixing loop or a baseline) and print its learning curve.
-    Run(Box<policy_advice::experiment::RunArgs>),
+    Run(Box<policy_advice::lab::experiment::RunArgs>),
     /// The paper's Figure 1: every method on every domain, CSVs, plots and a manifest.
     Figure1(Box<evaluation::figure1::Figure1Args>),
     /// The regret ratio rho of the grand teacher vs REGAL.C beside Theorem 2's factor.
@@ -149,7 +149,7 @@ struct BinArgs {
 
 impl BinArgs {
     fn exe(&self, name: &str) -> Result<PathBuf> {
-        let p = policy_advice::load::procs::sibling_exe(self.bin_dir.as_deref(), name);
+        let p = policy_advice::teacher::harness::sibling_exe(self.bin_dir.as_deref(), name);
         if !p.exists() {
             anyhow::bail!("{} not found: build it (cargo build --release) or give --bin-dir", p.display());
         }
@@ -235,7 +235,7 @@ fn load_command(cmd: LoadCommand) -> Result<()> {
     match cmd {
         LoadCommand::Fanout { teachers, domain, rounds, deadline_ms, bins } => {
             let (dir, _guard) = bins.work("fanout")?;
-            let opts = policy_advice::load::FanoutOptions {
+            let opts = policy_advice::ops::FanoutOptions {
                 teacher_exe: bins.exe("teacher")?,
                 dir,
                 domain,
@@ -244,11 +244,11 @@ fn load_command(cmd: LoadCommand) -> Result<()> {
                 deadline: std::time::Duration::from_millis(deadline_ms),
             };
             print_machine();
-            out!("{}", rt.block_on(policy_advice::load::fanout(&opts))?);
+            out!("{}", rt.block_on(policy_advice::ops::fanout(&opts))?);
         }
         LoadCommand::Memory { students, domain, concurrency, bins } => {
             let (dir, _guard) = bins.work("memory")?;
-            let opts = policy_advice::load::MemoryOptions {
+            let opts = policy_advice::ops::MemoryOptions {
                 teacher_exe: bins.exe("teacher")?,
                 dir,
                 domain,
@@ -256,7 +256,7 @@ fn load_command(cmd: LoadCommand) -> Result<()> {
                 concurrency,
             };
             print_machine();
-            out!("{}", rt.block_on(policy_advice::load::memory(&opts))?);
+            out!("{}", rt.block_on(policy_advice::ops::memory(&opts))?);
         }
     }
     Ok(())
@@ -270,7 +270,7 @@ fn soak_command(a: SoakArgs) -> Result<()> {
         anyhow::bail!("--mean-interval-secs {}: expected a positive number", a.mean_interval_secs);
     }
     let (dir, _guard) = a.bins.work("soak")?;
-    let mut o = policy_advice::load::soak::SoakOptions::new(
+    let mut o = policy_advice::ops::soak::SoakOptions::new(
         a.bins.exe("teacher")?,
         a.bins.exe("student")?,
         dir,
@@ -287,7 +287,7 @@ fn soak_command(a: SoakArgs) -> Result<()> {
     o.student_steps = a.student_steps;
     print_machine();
     eprintln!("soak: {} min, files in {}", a.minutes, o.dir.display());
-    let report = tokio::runtime::Runtime::new()?.block_on(policy_advice::load::soak::soak(&o))?;
+    let report = tokio::runtime::Runtime::new()?.block_on(policy_advice::ops::soak::soak(&o))?;
     outln!("{report}");
     if !report.ok() {
         anyhow::bail!("the soak found lost charges, changed answers, over-spent budgets or failed students");
@@ -340,8 +340,8 @@ struct DemoArgs {
     #[arg(long, default_value = "exp:0.5")]
     beta: String,
     /// REGAL.C's tie rule in the students' mixing loop: advice or least-tried (the earlier rule).
-    #[arg(long, value_enum, default_value_t = policy_advice::regal::TieBreak::Advice)]
-    ties: policy_advice::regal::TieBreak,
+    #[arg(long, value_enum, default_value_t = policy_advice::learn::regal::TieBreak::Advice)]
+    ties: policy_advice::learn::regal::TieBreak,
     /// Output folder.
     #[arg(long, default_value = "demo-results")]
     out: PathBuf,
@@ -354,7 +354,7 @@ impl Default for DemoArgs {
 }
 
 fn demo(args: DemoArgs) -> Result<()> {
-    let options = policy_advice::demo::DemoOptions {
+    let options = policy_advice::lab::demo::DemoOptions {
         domain: args.domain,
         teachers: args.teachers,
         policy: args.policy.parse()?,
@@ -367,7 +367,7 @@ fn demo(args: DemoArgs) -> Result<()> {
         out: args.out,
         progress: true,
     };
-    let report = tokio::runtime::Runtime::new()?.block_on(policy_advice::demo::run(options))?;
+    let report = tokio::runtime::Runtime::new()?.block_on(policy_advice::lab::demo::run(options))?;
     outln!("{}", report.table);
     for f in &report.files {
         outln!("wrote {}", f.display());
@@ -537,7 +537,7 @@ fn try_main() -> Result<()> {
             Ok(())
         }
         Command::Run(args) => {
-            policy_advice::experiment::run(&args)?;
+            policy_advice::lab::experiment::run(&args)?;
             Ok(())
         }
         Command::Figure1(args) => {

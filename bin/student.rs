@@ -4,10 +4,10 @@
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, CommandFactory, Parser, Subcommand};
-use policy_advice::experiment::{LearnerArgs, RunArgs};
-use policy_advice::service::client::ClientTls;
+use policy_advice::lab::experiment::{LearnerArgs, RunArgs};
 use policy_advice::student::remote::{Discovery, RemoteOptions};
 use policy_advice::student::{self, StudentConfig};
+use policy_advice::teacher::client::ClientTls;
 use policy_advice::{out, outln};
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -254,7 +254,7 @@ fn try_main() -> Result<()> {
     let argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
     let run_cmd = Cli::command().find_subcommand("run").cloned().expect("run is a subcommand");
     let argv = if argv.get(1).is_some_and(|a| a == "run") {
-        policy_advice::cli_config::expand(argv, 2, &run_cmd)?
+        policy_advice::settings::expand(argv, 2, &run_cmd)?
     } else {
         argv
     };

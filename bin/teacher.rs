@@ -1,17 +1,18 @@
 //! `teacher`: serve one teacher policy over gRPC under a durable per-student budget, and query
-//! a teacher from the command line. A thin wrapper over `policy_advice::service`.
+//! a teacher from the command line. A thin wrapper over `policy_advice::teacher`.
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
-use policy_advice::policies::PolicyKind;
-use policy_advice::proto::v1::{
+use policy_advice::ops::bench::{self, BenchOptions};
+use policy_advice::task::policies::PolicyKind;
+use policy_advice::teacher::client::{connect, teacher_client, Client, ClientTls};
+use policy_advice::teacher::harness::{TeacherLaunch, TeacherProcess};
+use policy_advice::teacher::proto::v1::{
     advise_result, AdviseBatchRequest, AdviseRequest, BudgetRequest, DescribeRequest, DescribeResponse,
 };
-use policy_advice::service::bench::{self, BenchOptions};
-use policy_advice::service::client::{connect, teacher_client, Client, ClientTls};
-use policy_advice::service::{BudgetSpec, Limits, Teacher, TeacherConfig, TlsPem, TokenMap};
+use policy_advice::teacher::{BudgetSpec, Limits, Teacher, TeacherConfig, TlsPem, TokenMap};
 use policy_advice::{out, outln};
-use std::io::{BufRead, Write};
+use std::io::Write;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -506,9 +507,9 @@ fn serve(args: ServeArgs) -> Result<()> {
     }
     .context("starting the async runtime")?;
     rt.block_on(async move {
-        let listener = policy_advice::service::bind(s.listen).await?;
+        let listener = policy_advice::teacher::bind(s.listen).await?;
         let metrics = match s.metrics {
-            Some(addr) => Some(policy_advice::service::bind(addr).await?),
+            Some(addr) => Some(policy_advice::teacher::bind(addr).await?),
             None => None,
         };
         let config = s.config;
@@ -689,59 +690,27 @@ async fn describe(args: DescribeArgs) -> Result<()> {
 // ---------------------------------------------------------------------------------------------
 // bench
 
-/// A teacher child process started by `teacher bench`, stopped with SIGTERM when dropped.
-struct Child {
-    child: std::process::Child,
-    dir: PathBuf,
-}
-
-impl Drop for Child {
-    fn drop(&mut self) {
-        // SAFETY: kill(2) on the pid of a child we started and have not yet reaped.
-        unsafe { libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM) };
-        let _ = self.child.wait();
-        let _ = std::fs::remove_dir_all(&self.dir);
-    }
-}
-
-fn start_teacher(domain: &str, threads: usize) -> Result<(Child, String)> {
-    let dir = std::env::temp_dir().join(format!("teacher-bench-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+/// Start a teacher process for `teacher bench`, its durable ledger in `dir`.
+async fn start_teacher(domain: &str, threads: usize, dir: &Path) -> Result<TeacherProcess> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let exe = std::env::current_exe().context("locating the teacher binary")?;
-    let mut child = std::process::Command::new(exe)
-        .args(["serve", "--domain", domain, "--listen", "127.0.0.1:0", "--log", "warn", "--worker-threads"])
-        .arg(threads.to_string())
-        .arg("--ledger")
-        .arg(dir.join("bench.redb"))
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .context("starting a teacher")?;
-    let stdout = child.stdout.take().context("teacher stdout")?;
-    let child = Child { child, dir };
-    let mut lines = std::io::BufReader::new(stdout).lines();
-    let addr = loop {
-        match lines.next() {
-            Some(line) => {
-                if let Some(a) = line?.strip_prefix("listening on ") {
-                    break a.to_string();
-                }
-            }
-            None => bail!("the teacher exited before listening"),
-        }
-    };
-    // Keep draining its stdout so that it never blocks on a full pipe.
-    std::thread::spawn(move || lines.for_each(drop));
-    Ok((child, format!("http://{addr}")))
+    let launch = TeacherLaunch::new(exe)
+        .args(["--domain", domain, "--listen", "127.0.0.1:0", "--log", "warn", "--worker-threads"])
+        .args([threads.to_string()])
+        .args([std::ffi::OsString::from("--ledger"), dir.join("bench.redb").into()]);
+    Ok(launch.spawn().await?)
 }
 
 fn bench_command(args: BenchArgs) -> Result<()> {
-    let (child, addr) = match &args.addr {
-        Some(a) => (None, a.clone()),
-        None => {
-            let (c, a) = start_teacher(&args.domain, args.server_threads)?;
-            (Some(c), a)
-        }
+    // The load generator runs on one thread, like a student daemon's network loop; the other
+    // core is left to the teacher.
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let dir = std::env::temp_dir().join(format!("teacher-bench-{}", std::process::id()));
+    let mut child = match &args.addr {
+        Some(_) => None,
+        None => Some(rt.block_on(start_teacher(&args.domain, args.server_threads, &dir))?),
     };
+    let addr = args.addr.clone().unwrap_or_else(|| child.as_ref().map(TeacherProcess::url).unwrap_or_default());
     let mut opts = BenchOptions::new(addr.clone());
     opts.uncharged_samples = args.uncharged_samples;
     opts.charged_samples = args.charged_samples;
@@ -749,11 +718,13 @@ fn bench_command(args: BenchArgs) -> Result<()> {
     opts.duration = positive_secs(args.seconds, "--seconds")?;
     opts.connections = args.connections;
     opts.stream_window = args.stream_window;
-    // The load generator runs on one thread, like a student daemon's network loop; the other
-    // core is left to the teacher.
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let load_before = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    let report = rt.block_on(bench::run(&opts))?;
+    let report = rt.block_on(bench::run(&opts));
+    if let Some(c) = child.as_mut() {
+        rt.block_on(c.process.terminate(Duration::from_secs(10)));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    let report = report?;
     drop(rt);
     outln!(
         "teacher at {addr}{}",
@@ -774,6 +745,5 @@ fn bench_command(args: BenchArgs) -> Result<()> {
     );
     outln!("load average before the run: {}", load_before.split_whitespace().take(3).collect::<Vec<_>>().join(" "));
     out!("{report}");
-    drop(child);
     Ok(())
 }

@@ -6,12 +6,12 @@
 mod common;
 
 use common::{start, Running};
-use policy_advice::advisor::{Advisor, Reply};
-use policy_advice::experiment::RunArgs;
-use policy_advice::policies::PolicyKind;
-use policy_advice::service::TeacherConfig;
+use policy_advice::lab::experiment::RunArgs;
+use policy_advice::learn::advisor::{Advisor, Reply};
 use policy_advice::student::remote::{Discovery, RemoteAdvisor, RemoteError, RemoteOptions, Resolve, ResolveFuture};
 use policy_advice::student::{self, StudentConfig};
+use policy_advice::task::policies::PolicyKind;
+use policy_advice::teacher::TeacherConfig;
 use std::net::SocketAddr;
 use std::path::Path;
 use std::sync::{Arc, Mutex};
@@ -75,7 +75,7 @@ async fn reconcile_adds_drops_and_rechecks_teachers() {
     let dir = tempfile::tempdir().unwrap();
     let t = teachers(3, "grid-world", dir.path(), "t").await;
     let wrong = teachers(1, "combination-lock", dir.path(), "w").await;
-    let mdp = policy_advice::domains::load("grid-world").unwrap();
+    let mdp = policy_advice::task::domains::load("grid-world").unwrap();
     let answer = Arc::new(Answer::default());
     answer.set(&[t[0].addr, t[1].addr]);
     let a = RemoteAdvisor::discover(&[], &[], mdp.name(), mdp.fingerprint(), options(&answer, "d1")).await.unwrap();
@@ -137,7 +137,7 @@ async fn reconcile_adds_drops_and_rechecks_teachers() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn startup_waits_for_a_first_answer_then_fails_clearly() {
     let answer = Arc::new(Answer::default());
-    let mdp = policy_advice::domains::load("combination-lock").unwrap();
+    let mdp = policy_advice::task::domains::load("combination-lock").unwrap();
     let err = match RemoteAdvisor::discover(&[], &[], mdp.name(), mdp.fingerprint(), options(&answer, "d2")).await {
         Err(e) => e,
         Ok(_) => panic!("an empty answer cannot start a student"),

@@ -3,12 +3,12 @@
 //! transports agree, and the transfer test reports the documented fields.
 
 use clap::Parser;
-use policy_advice::evaluation::figure1::{self, Figure1Options, Transport};
-use policy_advice::evaluation::sweep::{self, SweepOptions};
-use policy_advice::evaluation::transfer::{self, TransferOptions};
-use policy_advice::evaluation::{paper_args, rho};
-use policy_advice::experiment::Experiment;
-use policy_advice::measures::mean_and_se;
+use policy_advice::lab::evaluation::figure1::{self, Figure1Options, Transport};
+use policy_advice::lab::evaluation::sweep::{self, SweepOptions};
+use policy_advice::lab::evaluation::transfer::{self, TransferOptions};
+use policy_advice::lab::evaluation::{paper_args, rho};
+use policy_advice::lab::experiment::Experiment;
+use policy_advice::learn::measures::mean_and_se;
 
 #[derive(Parser)]
 struct Sweep {

@@ -4,12 +4,12 @@
 //! no panic, no abort, no hang. Deterministic (fixed proptest seeds); `FUZZ_CASES=N` raises the
 //! number of cases per target for release checks (`scripts/fuzz.sh`).
 
-use policy_advice::advisor::LocalAdvisor;
-use policy_advice::ledger::{Ledger, LedgerMeta, LedgerOptions};
-use policy_advice::mdp::{json, Mdp};
-use policy_advice::mixing::{MixingConfig, MixingRun};
-use policy_advice::policies::{Policy, PolicyKind};
-use policy_advice::solver::{solve, SolveOptions};
+use policy_advice::learn::advisor::LocalAdvisor;
+use policy_advice::learn::mixing::{MixingConfig, MixingRun};
+use policy_advice::task::mdp::{json, Mdp};
+use policy_advice::task::policies::{Policy, PolicyKind};
+use policy_advice::task::solver::{solve, SolveOptions};
+use policy_advice::teacher::ledger::{Ledger, LedgerMeta, LedgerOptions};
 use proptest::prelude::*;
 use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -149,7 +149,7 @@ fn report(target: &str, t: &Tally, started: Instant) {
 fn mutated_task_files_never_panic() {
     let mut bases = Vec::new();
     for spec in ["combination-lock:n=4", "grid-world", "random-mdp:states=30,actions=3,successors=3,seed=2"] {
-        bases.push(json::to_json_string(&policy_advice::domains::load(spec).unwrap()).into_bytes());
+        bases.push(json::to_json_string(&policy_advice::task::domains::load(spec).unwrap()).into_bytes());
     }
     let tally = std::cell::RefCell::new(Tally::default());
     let started = Instant::now();
@@ -247,7 +247,7 @@ fn checkpoint(m: &Arc<Mdp>, iterations: usize) -> String {
 
 #[test]
 fn mutated_checkpoints_never_panic() {
-    let m = Arc::new(policy_advice::domains::load("combination-lock:n=6").unwrap());
+    let m = Arc::new(policy_advice::task::domains::load("combination-lock:n=6").unwrap());
     let sol = solve(&m, &SolveOptions::default()).unwrap();
     let policy = Policy::build(&PolicyKind::Optimal, &m, &sol).unwrap();
     let bases = [checkpoint(&m, 1).into_bytes(), checkpoint(&m, 3).into_bytes()];
@@ -281,7 +281,7 @@ fn mutated_checkpoints_never_panic() {
 /// The checkpoint edits, each refused with the reason.
 #[test]
 fn edited_checkpoints_are_refused_with_the_reason() {
-    let m = Arc::new(policy_advice::domains::load("combination-lock:n=3").unwrap());
+    let m = Arc::new(policy_advice::task::domains::load("combination-lock:n=3").unwrap());
     let text = checkpoint(&m, 2);
     assert!(MixingRun::from_json(Arc::clone(&m), &text).is_ok());
     // Edit the value after the `nth` occurrence of `key` (text edits: the RNG state holds 128-bit

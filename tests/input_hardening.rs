@@ -32,8 +32,8 @@ fn refused(what: &str, (rc, out, err): (i32, String, String), words: &[&str]) {
 
 /// The exported combination lock with the reward of its first pair replaced by `reward`.
 fn lock_with_reward(dir: &Path, reward: &str) -> String {
-    let m = policy_advice::domains::load("combination-lock:n=4").unwrap();
-    let text = policy_advice::mdp::json::to_json_string(&m);
+    let m = policy_advice::task::domains::load("combination-lock:n=4").unwrap();
+    let text = policy_advice::task::mdp::json::to_json_string(&m);
     let edited = text.replacen("[0, 0, -1.0]", &format!("[0, 0, {reward}]"), 1);
     assert_ne!(text, edited);
     let path = dir.join(format!("lock-{reward}.json"));

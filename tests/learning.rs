@@ -2,24 +2,24 @@
 //! the mixing loop follows its beta schedule, beats REGAL.C with good teachers, survives bad
 //! ones (where RLPA cannot), resumes from a checkpoint exactly, and experiments are reproducible.
 
-use policy_advice::advisor::{Advisor, LocalAdvisor, Reply};
-use policy_advice::baselines::regal::RegalRun;
-use policy_advice::baselines::{Horizon, Run};
-use policy_advice::domains::{self, combination_lock};
-use policy_advice::experiment::{self, Experiment, RunArgs};
-use policy_advice::grand_teacher::{GrandTeacherConfig, TieRule};
-use policy_advice::measures::IterationRecord;
-use policy_advice::mixing::{BetaSchedule, Construction, MixMode, MixingConfig, MixingRun, Replan};
-use policy_advice::policies::{Policy, PolicyKind};
-use policy_advice::regal::{RegalConfig, TieBreak};
-use policy_advice::solver::{evaluate_deterministic, solve, SolveOptions};
+use policy_advice::lab::experiment::{self, Experiment, RunArgs};
+use policy_advice::learn::advisor::{Advisor, LocalAdvisor, Reply};
+use policy_advice::learn::baselines::regal::RegalRun;
+use policy_advice::learn::baselines::{Horizon, Run};
+use policy_advice::learn::grand_teacher::{GrandTeacherConfig, TieRule};
+use policy_advice::learn::measures::IterationRecord;
+use policy_advice::learn::mixing::{BetaSchedule, Construction, MixMode, MixingConfig, MixingRun, Replan};
+use policy_advice::learn::regal::{RegalConfig, TieBreak};
+use policy_advice::task::domains::{self, combination_lock};
+use policy_advice::task::policies::{Policy, PolicyKind};
+use policy_advice::task::solver::{evaluate_deterministic, solve, SolveOptions};
 use std::sync::Arc;
 
-fn lock() -> Arc<policy_advice::mdp::Mdp> {
+fn lock() -> Arc<policy_advice::task::mdp::Mdp> {
     Arc::new(combination_lock::build(10))
 }
 
-fn teachers(m: &policy_advice::mdp::Mdp, kind: PolicyKind, k: usize) -> Vec<Policy> {
+fn teachers(m: &policy_advice::task::mdp::Mdp, kind: PolicyKind, k: usize) -> Vec<Policy> {
     let sol = solve(m, &SolveOptions::default()).unwrap();
     vec![Policy::build(&kind, m, &sol).unwrap(); k]
 }
@@ -52,7 +52,7 @@ fn regal_alone_learns_the_lock_in_a_million_steps() {
 
 /// Runs the mixing loop and returns its curve.
 fn mix(
-    m: &Arc<policy_advice::mdp::Mdp>,
+    m: &Arc<policy_advice::task::mdp::Mdp>,
     config: MixingConfig,
     policies: &[Policy],
     budget: u64,
@@ -144,8 +144,8 @@ fn paper_run(domain: &str, method: &str, teachers: &str, ties: TieBreak) -> (f64
     assert_eq!(curves.len(), 10);
     let regrets: Vec<f64> = curves.iter().map(|c| c.last().unwrap().regret(exp.lambda_star())).collect();
     let finals: Vec<f64> = curves.iter().map(|c| c.last().unwrap().average_reward).collect();
-    let (m, se) = policy_advice::measures::mean_and_se(&regrets);
-    let (f, _) = policy_advice::measures::mean_and_se(&finals);
+    let (m, se) = policy_advice::learn::measures::mean_and_se(&regrets);
+    let (f, _) = policy_advice::learn::measures::mean_and_se(&finals);
     (m, se, f, exp.lambda_star())
 }
 

@@ -11,7 +11,7 @@
 //! passes. Every namespace, link and process it makes is removed at the end, also on failure
 //! (the `Lab` guard). Traffic only goes to addresses of the lab (10.213.0.0/24 on its veths).
 
-use policy_advice::load::procs::{spawn_teacher, TeacherProc};
+use policy_advice::teacher::harness::{TeacherLaunch, TeacherProcess};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -87,7 +87,7 @@ fn remove_stale_labs() {
 /// namespaces (and their veths and bridge) and the lab's /etc/netns files.
 struct Lab {
     prefix: String,
-    teachers: Vec<TeacherProc>,
+    teachers: Vec<TeacherProcess>,
     student: Option<tokio::process::Child>,
     relay: Option<Relay>,
 }
@@ -293,7 +293,8 @@ async fn partitions_and_slow_teachers_are_survived_across_namespaces() {
         .collect();
         let exe = Path::new(env!("CARGO_BIN_EXE_teacher"));
         let log = dir.path().join(format!("t{i}.log"));
-        let t = spawn_teacher(&wrap(&format!("t{i}")), exe, &args, &log, Duration::from_secs(30)).await.unwrap();
+        let launch = TeacherLaunch::new(exe).wrapper(&wrap(&format!("t{i}"))).args(args).log(log);
+        let t = launch.timeout(Duration::from_secs(30)).spawn().await.unwrap();
         lab.teachers.push(t);
     }
     let mut addrs: Vec<String> = (0..TEACHERS).map(teacher_addr).collect();
@@ -390,7 +391,7 @@ async fn partitions_and_slow_teachers_are_survived_across_namespaces() {
 
     // Stop the teachers cleanly, then take the lab down and check that nothing is left.
     for t in lab.teachers.iter_mut() {
-        t.proc.terminate(Duration::from_secs(10)).await;
+        t.process.terminate(Duration::from_secs(10)).await;
     }
     drop(lab);
     let list = Command::new("ip").args(["netns", "list"]).output().unwrap();

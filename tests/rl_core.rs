@@ -1,10 +1,10 @@
 //! The RL core checked against exact answers: hand-computed gains, known state counts,
 //! shortest paths found by BFS over the built MDPs, JSON round trips and teacher orderings.
 
-use policy_advice::domains::{self, combination_lock};
-use policy_advice::mdp::json;
-use policy_advice::policies::{Policy, PolicyKind};
-use policy_advice::solver::{evaluate_deterministic, solve, SolveOptions};
+use policy_advice::task::domains::{self, combination_lock};
+use policy_advice::task::mdp::json;
+use policy_advice::task::policies::{Policy, PolicyKind};
+use policy_advice::task::solver::{evaluate_deterministic, solve, SolveOptions};
 use std::collections::VecDeque;
 
 fn opts() -> SolveOptions {
@@ -44,7 +44,7 @@ fn grid_world_counts_and_gain() {
 }
 
 /// Shortest number of steps from the start to a transition paying +1, by BFS over the MDP.
-fn shortest_to_reward(m: &policy_advice::mdp::Mdp) -> Option<usize> {
+fn shortest_to_reward(m: &policy_advice::task::mdp::Mdp) -> Option<usize> {
     let mut dist = vec![usize::MAX; m.n_states()];
     dist[m.start()] = 0;
     let mut q = VecDeque::from([m.start()]);

@@ -3,8 +3,9 @@
 //! while) must end with every acknowledged charge in the ledgers and no budget over-spent; the
 //! fan-out and memory measurements run end to end on a tiny scale; the CLI refuses bad settings.
 
-use policy_advice::load::soak::{soak, SoakOptions};
-use policy_advice::load::{fanout, memory, FanoutOptions, MemoryOptions};
+use policy_advice::ops::soak::{soak, SoakOptions};
+use policy_advice::ops::{fanout, memory, FanoutOptions, MemoryOptions};
+use policy_advice::teacher::harness::TeacherLaunch;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -92,20 +93,11 @@ fn soak_and_load_commands_refuse_bad_settings() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn teacher_health_command_follows_the_health_service() {
     let dir = tempfile::tempdir().unwrap();
-    let args: Vec<String> = ["--domain", "combination-lock", "--listen", "127.0.0.1:0", "--ledger"]
-        .iter()
-        .map(|s| s.to_string())
-        .chain([dir.path().join("t.redb").display().to_string()])
-        .collect();
-    let mut t = policy_advice::load::procs::spawn_teacher(
-        &[],
-        &exe("teacher"),
-        &args,
-        &dir.path().join("t.log"),
-        Duration::from_secs(30),
-    )
-    .await
-    .unwrap();
+    let launch = TeacherLaunch::new(exe("teacher"))
+        .args(["--domain", "combination-lock", "--listen", "127.0.0.1:0", "--ledger"])
+        .args([dir.path().join("t.redb")])
+        .log(dir.path().join("t.log"));
+    let mut t = launch.timeout(Duration::from_secs(30)).spawn().await.unwrap();
     let url = t.url();
     let health = |extra: &[&str]| {
         let out =
@@ -121,7 +113,7 @@ async fn teacher_health_command_follows_the_health_service() {
     assert!(ok && text.contains("server: SERVING"), "{text}");
     let (ok, text) = tokio::task::block_in_place(|| health(&["--service", "no.such.Service"]));
     assert!(!ok && text.contains("NOT_FOUND"), "{text}");
-    assert!(t.proc.terminate(Duration::from_secs(10)).await, "a clean exit on SIGTERM");
+    assert!(t.process.terminate(Duration::from_secs(10)).await, "a clean exit on SIGTERM");
     let (ok, text) = tokio::task::block_in_place(|| health(&[]));
     assert!(!ok && text.contains("cannot connect"), "{text}");
 }

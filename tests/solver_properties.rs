@@ -3,8 +3,8 @@
 //! (P + I) / 2 (aperiodic, same limit), gives every state's gain g = P* r for any policy,
 //! multichain included.
 
-use policy_advice::mdp::{json, Mdp, MdpBuilder};
-use policy_advice::solver::{deterministic_weights, evaluate, solve, SolveOptions};
+use policy_advice::task::mdp::{json, Mdp, MdpBuilder};
+use policy_advice::task::solver::{deterministic_weights, evaluate, solve, SolveOptions};
 use proptest::prelude::*;
 
 /// A random MDP; with `communicating`, every action also moves to s+1 (mod S) with positive

@@ -2,18 +2,18 @@
 //! teachers killed mid-run, all teachers down, a wrong fingerprint, budgets running out, and a
 //! student killed with SIGKILL and resumed to byte-identical output.
 
-use policy_advice::experiment::csv::to_csv;
-use policy_advice::experiment::{Experiment, RunArgs};
-use policy_advice::policies::PolicyKind;
-use policy_advice::service::{self, BudgetSpec, TeacherConfig};
+use policy_advice::lab::experiment::csv::to_csv;
+use policy_advice::lab::experiment::{Experiment, RunArgs};
 use policy_advice::student::remote::{RemoteError, RemoteOptions};
 use policy_advice::student::{self, StudentConfig, StudentError};
+use policy_advice::task::policies::PolicyKind;
+use policy_advice::teacher::harness::{TeacherLaunch, TeacherPool, TeacherProcess};
+use policy_advice::teacher::{BudgetSpec, TeacherConfig};
 use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
-use tokio::sync::oneshot;
 
 fn learner(domain: &str, seed: u64) -> RunArgs {
     let mut args = RunArgs::for_domain(domain);
@@ -23,38 +23,14 @@ fn learner(domain: &str, seed: u64) -> RunArgs {
     args
 }
 
-/// In-process teacher servers on `127.0.0.1:0`; dropped at the end of the test.
-struct Teachers {
-    addrs: Vec<String>,
-    stops: Vec<oneshot::Sender<()>>,
-    tasks: Vec<tokio::task::JoinHandle<Result<(), service::ServeError>>>,
-}
-
-impl Teachers {
-    async fn start(n: usize, domain: &str, policy: PolicyKind, budget: BudgetSpec, dir: &Path) -> Teachers {
-        let mut t = Teachers { addrs: Vec::new(), stops: Vec::new(), tasks: Vec::new() };
-        for i in 0..n {
-            let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-            t.addrs.push(format!("http://{}", listener.local_addr().unwrap()));
-            let mut config = TeacherConfig::new(domain, policy.clone(), dir.join(format!("t{i}.redb")));
-            config.budget = budget;
-            let (tx, rx) = oneshot::channel::<()>();
-            t.stops.push(tx);
-            t.tasks.push(tokio::spawn(service::serve(listener, config, async {
-                let _ = rx.await;
-            })));
-        }
-        t
-    }
-
-    async fn stop(self) {
-        for s in self.stops {
-            let _ = s.send(());
-        }
-        for t in self.tasks {
-            t.await.unwrap().unwrap();
-        }
-    }
+/// `n` in-process teachers of `domain` on `127.0.0.1:0`, ledgers `t<i>.redb` in `dir`.
+async fn start_teachers(n: usize, domain: &str, policy: PolicyKind, budget: BudgetSpec, dir: &Path) -> TeacherPool {
+    let configs = (0..n).map(|i| {
+        let mut config = TeacherConfig::new(domain, policy.clone(), dir.join(format!("t{i}.redb")));
+        config.budget = budget;
+        config
+    });
+    TeacherPool::start(configs).await.unwrap()
 }
 
 fn config(args: RunArgs, teachers: &[String], out: &Path, early_close: bool) -> StudentConfig {
@@ -77,11 +53,11 @@ fn config(args: RunArgs, teachers: &[String], out: &Path, early_close: bool) -> 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn grpc_result_equals_in_process_result() {
     let dir = tempfile::tempdir().unwrap();
-    let teachers = Teachers::start(10, "grid-world", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
+    let teachers = start_teachers(10, "grid-world", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
     let args = learner("grid-world", 11);
     // Without early close every teacher votes in every round, exactly as in-process.
     let report =
-        student::run(config(args.clone(), &teachers.addrs, &dir.path().join("exact"), false), |_| {}).await.unwrap();
+        student::run(config(args.clone(), &teachers.urls(), &dir.path().join("exact"), false), |_| {}).await.unwrap();
     let exp = Experiment::from_args(&args).unwrap();
     let local = exp.run_trial(0).unwrap();
     assert_eq!(report.csv, to_csv(&exp, std::slice::from_ref(&local)), "gRPC and in-process runs differ");
@@ -90,35 +66,36 @@ async fn grpc_result_equals_in_process_result() {
         assert!(dir.path().join("exact").join(f).exists(), "{f} missing");
     }
     // With early close (the default) the vote is the same, so the rewards are too.
-    let early = student::run(config(args, &teachers.addrs, &dir.path().join("early"), true), |_| {}).await.unwrap();
-    let rewards = |r: &[policy_advice::measures::IterationRecord]| r.iter().map(|x| x.total_reward).collect::<Vec<_>>();
+    let early = student::run(config(args, &teachers.urls(), &dir.path().join("early"), true), |_| {}).await.unwrap();
+    let rewards =
+        |r: &[policy_advice::learn::measures::IterationRecord]| r.iter().map(|x| x.total_reward).collect::<Vec<_>>();
     assert_eq!(rewards(&early.records), rewards(&local));
     assert_eq!(early.status.teachers_alive, 10);
-    teachers.stop().await;
+    teachers.stop().await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn wrong_fingerprint_is_refused_at_start_up() {
     let dir = tempfile::tempdir().unwrap();
-    let good = Teachers::start(2, "grid-world", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
+    let good = start_teachers(2, "grid-world", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
     let bad_dir = dir.path().join("bad");
     std::fs::create_dir_all(&bad_dir).unwrap();
-    let bad = Teachers::start(1, "combination-lock", PolicyKind::Optimal, BudgetSpec::States, &bad_dir).await;
-    let mut addrs = good.addrs.clone();
-    addrs.push(bad.addrs[0].clone());
+    let bad = start_teachers(1, "combination-lock", PolicyKind::Optimal, BudgetSpec::States, &bad_dir).await;
+    let mut addrs = good.urls().to_vec();
+    addrs.push(bad.urls()[0].clone());
     let err = student::run(config(learner("grid-world", 1), &addrs, &dir.path().join("out"), true), |_| {})
         .await
         .unwrap_err();
     match &err {
         StudentError::Remote(RemoteError::FingerprintMismatch { teacher, their_task, .. }) => {
-            assert_eq!(teacher, &bad.addrs[0]);
+            assert_eq!(teacher, &bad.urls()[0]);
             assert_eq!(their_task, "combination-lock:n=10");
         }
         other => panic!("expected a fingerprint mismatch, got {other}"),
     }
-    assert!(err.to_string().contains(&bad.addrs[0]), "the message names the teacher: {err}");
-    good.stop().await;
-    bad.stop().await;
+    assert!(err.to_string().contains(&bad.urls()[0]), "the message names the teacher: {err}");
+    good.stop().await.unwrap();
+    bad.stop().await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -151,9 +128,9 @@ fn hold_port(addr: std::net::SocketAddr) -> tokio::net::TcpSocket {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn budget_exhaustion_mid_run_is_reported() {
     let dir = tempfile::tempdir().unwrap();
-    let teachers = Teachers::start(3, "grid-world", PolicyKind::Optimal, BudgetSpec::Fixed(5), dir.path()).await;
+    let teachers = start_teachers(3, "grid-world", PolicyKind::Optimal, BudgetSpec::Fixed(5), dir.path()).await;
     let report =
-        student::run(config(learner("grid-world", 3), &teachers.addrs, &dir.path().join("out"), false), |_| {})
+        student::run(config(learner("grid-world", 3), &teachers.urls(), &dir.path().join("out"), false), |_| {})
             .await
             .unwrap();
     assert_eq!(report.records.len(), 6);
@@ -161,53 +138,27 @@ async fn budget_exhaustion_mid_run_is_reported() {
     assert!(report.status.teachers.iter().all(|t| t.exhausted > 0 && t.alive), "{:?}", report.status.teachers);
     let summary = std::fs::read_to_string(dir.path().join("out/summary.json")).unwrap();
     assert!(summary.contains("\"exhausted\""));
-    teachers.stop().await;
+    teachers.stop().await.unwrap();
 }
 
-/// A teacher process (the real binary) on `127.0.0.1:0`, killed when dropped.
-struct TeacherProcess {
-    child: Child,
-    addr: String,
+/// `n` teacher processes (the real binary, optimal policy) of `domain` on `127.0.0.1:0`, their
+/// ledgers `t<i>.redb` in `dir`; killed when dropped.
+async fn spawn_many(domain: &str, n: usize, dir: &Path) -> Vec<TeacherProcess> {
+    let mut procs = Vec::with_capacity(n);
+    for i in 0..n {
+        let launch = TeacherLaunch::new(env!("CARGO_BIN_EXE_teacher"))
+            .args(["--domain", domain, "--policy", "optimal", "--listen", "127.0.0.1:0", "--ledger"])
+            .args([dir.join(format!("t{i}.redb"))]);
+        procs.push(launch.spawn().await.unwrap());
+    }
+    procs
 }
 
-impl TeacherProcess {
-    fn spawn(domain: &str, ledger: &Path) -> TeacherProcess {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_teacher"))
-            .args(["serve", "--domain", domain, "--policy", "optimal", "--listen", "127.0.0.1:0", "--ledger"])
-            .arg(ledger)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap();
-        let mut line = String::new();
-        let mut stdout = BufReader::new(child.stdout.take().unwrap());
-        stdout.read_line(&mut line).unwrap();
-        // Keep draining its output so that the teacher never writes to a closed pipe.
-        std::thread::spawn(move || std::io::copy(&mut stdout, &mut std::io::sink()));
-        let addr = line.trim().strip_prefix("listening on ").expect("the teacher prints its address").to_string();
-        TeacherProcess { child, addr: format!("http://{addr}") }
-    }
-}
-
-impl TeacherProcess {
-    /// `n` teachers of `domain`, their ledgers `t<i>.redb` in `dir`.
-    fn spawn_many(domain: &str, n: usize, dir: &Path) -> Vec<TeacherProcess> {
-        (0..n).map(|i| TeacherProcess::spawn(domain, &dir.join(format!("t{i}.redb")))).collect()
-    }
-
-    /// SIGKILL the teacher, reap it and hold its port so that no parallel server can take it.
-    fn kill_and_hold(&mut self) -> tokio::net::TcpSocket {
-        self.child.kill().unwrap();
-        self.child.wait().unwrap();
-        hold_port(self.addr.strip_prefix("http://").unwrap().parse().unwrap())
-    }
-}
-
-impl Drop for TeacherProcess {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
+/// SIGKILL the teacher, reap it (from the student's synchronous progress callback) and hold its
+/// port so that no parallel server can take it.
+fn kill_and_hold(t: &mut TeacherProcess) -> tokio::net::TcpSocket {
+    tokio::task::block_in_place(|| tokio::runtime::Handle::current().block_on(t.process.kill()));
+    hold_port(t.addr.parse().unwrap())
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -216,8 +167,8 @@ async fn three_of_ten_teachers_killed_mid_run() {
     // A random MDP of 2,000 states, so the student keeps meeting new states (and asking) all run
     // (on Block Dude's 781 states a student that follows the advice stops meeting new ones).
     let domain = "random-mdp:states=2000,actions=4,successors=5,seed=1";
-    let procs: Vec<TeacherProcess> = TeacherProcess::spawn_many(domain, 10, dir.path());
-    let addrs: Vec<String> = procs.iter().map(|p| p.addr.clone()).collect();
+    let procs: Vec<TeacherProcess> = spawn_many(domain, 10, dir.path()).await;
+    let addrs: Vec<String> = procs.iter().map(TeacherProcess::url).collect();
     let procs = Arc::new(Mutex::new(procs));
     let votes_at_kill = Arc::new(Mutex::new(Vec::new()));
     let held = Arc::new(Mutex::new(Vec::new()));
@@ -229,7 +180,7 @@ async fn three_of_ten_teachers_killed_mid_run() {
         if s.iteration == 1 {
             let mut procs = p.lock().unwrap();
             for t in procs.iter_mut().take(3) {
-                h.lock().unwrap().push(t.kill_and_hold());
+                h.lock().unwrap().push(kill_and_hold(t));
             }
             *v.lock().unwrap() = s.votes.clone();
         }
@@ -278,8 +229,8 @@ fn student_cmd(addrs: &[String], out: &Path, id: &str, resume: bool) -> Command 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn killed_student_resumes_to_identical_output() {
     let dir = tempfile::tempdir().unwrap();
-    let teachers = Teachers::start(5, "grid-world", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
-    let addrs = teachers.addrs.clone();
+    let teachers = start_teachers(5, "grid-world", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
+    let addrs = teachers.urls().to_vec();
     let d = dir.path().to_path_buf();
     tokio::task::spawn_blocking(move || {
         // Uninterrupted reference run.
@@ -321,14 +272,14 @@ async fn killed_student_resumes_to_identical_output() {
     })
     .await
     .unwrap();
-    teachers.stop().await;
+    teachers.stop().await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn status_endpoint_reports_progress() {
     let dir = tempfile::tempdir().unwrap();
-    let teachers = Teachers::start(2, "combination-lock", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
-    let mut cfg = config(learner("combination-lock", 5), &teachers.addrs, &dir.path().join("out"), true);
+    let teachers = start_teachers(2, "combination-lock", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
+    let mut cfg = config(learner("combination-lock", 5), &teachers.urls(), &dir.path().join("out"), true);
     cfg.status = Some("127.0.0.1:0".parse().unwrap());
     let seen = Arc::new(Mutex::new(None));
     let s2 = Arc::clone(&seen);
@@ -351,7 +302,7 @@ async fn status_endpoint_reports_progress() {
     assert_eq!(v["teachers_alive"], 2);
     assert_eq!(v["votes"].as_array().unwrap().len(), 2);
     assert!(report.status.done);
-    teachers.stop().await;
+    teachers.stop().await.unwrap();
 }
 
 /// With early close (the default) the two live teachers decide every round before the killed
@@ -361,8 +312,8 @@ async fn a_killed_teacher_is_reported_failed_with_early_close() {
     let dir = tempfile::tempdir().unwrap();
     // A random MDP of 2,000 states: the student keeps meeting new states (and asking) all run.
     let domain = "random-mdp:states=2000,actions=4,successors=5,seed=1";
-    let procs: Vec<TeacherProcess> = TeacherProcess::spawn_many(domain, 3, dir.path());
-    let addrs: Vec<String> = procs.iter().map(|p| p.addr.clone()).collect();
+    let procs: Vec<TeacherProcess> = spawn_many(domain, 3, dir.path()).await;
+    let addrs: Vec<String> = procs.iter().map(TeacherProcess::url).collect();
     let procs = Arc::new(Mutex::new(procs));
     let held = Arc::new(Mutex::new(Vec::new()));
     let (p, h) = (Arc::clone(&procs), Arc::clone(&held));
@@ -372,7 +323,7 @@ async fn a_killed_teacher_is_reported_failed_with_early_close() {
     let report = student::run(config(args, &addrs, &dir.path().join("out"), true), move |s| {
         if s.iteration == 1 {
             let mut procs = p.lock().unwrap();
-            h.lock().unwrap().push(procs[0].kill_and_hold());
+            h.lock().unwrap().push(kill_and_hold(&mut procs[0]));
         }
     })
     .await
@@ -389,40 +340,40 @@ async fn a_killed_teacher_is_reported_failed_with_early_close() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_empty_student_id_is_refused_up_front() {
     let dir = tempfile::tempdir().unwrap();
-    let teachers = Teachers::start(1, "combination-lock", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
+    let teachers = start_teachers(1, "combination-lock", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
     for id in ["", "a\u{7}b"] {
-        let mut cfg = config(learner("combination-lock", 5), &teachers.addrs, &dir.path().join("out"), true);
+        let mut cfg = config(learner("combination-lock", 5), &teachers.urls(), &dir.path().join("out"), true);
         cfg.remote.student_id = id.into();
         let e = student::run(cfg, |_| {}).await.expect_err("refused");
         assert!(matches!(e, StudentError::StudentId(_)), "{e}");
         assert!(!dir.path().join("out/summary.json").exists());
     }
     let out = Command::new(env!("CARGO_BIN_EXE_student"))
-        .args(["run", "--domain", "combination-lock", "--student-id", "", "--teacher", &teachers.addrs[0], "--out"])
+        .args(["run", "--domain", "combination-lock", "--student-id", "", "--teacher", &teachers.urls()[0], "--out"])
         .arg(dir.path().join("cli"))
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("student id"), "{}", String::from_utf8_lossy(&out.stderr));
-    teachers.stop().await;
+    teachers.stop().await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_edited_checkpoint_is_refused_on_resume() {
     let dir = tempfile::tempdir().unwrap();
-    let teachers = Teachers::start(1, "combination-lock", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
+    let teachers = start_teachers(1, "combination-lock", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
     let out = dir.path().join("out");
     let mut args = learner("combination-lock", 5);
     args.learner.iterations = 2;
-    student::run(config(args.clone(), &teachers.addrs, &out, true), |_| {}).await.unwrap();
+    student::run(config(args.clone(), &teachers.urls(), &out, true), |_| {}).await.unwrap();
     let path = out.join("checkpoint.json");
     let text = std::fs::read_to_string(&path).unwrap();
     let at = text.rfind("\"state\":").unwrap() + "\"state\":".len();
     let end = at + text[at..].find(',').unwrap();
     std::fs::write(&path, format!("{}1000000{}", &text[..at], &text[end..])).unwrap();
-    let mut cfg = config(args, &teachers.addrs, &out, true);
+    let mut cfg = config(args, &teachers.urls(), &out, true);
     cfg.resume = true;
     let e = student::run(cfg, |_| {}).await.expect_err("an edited checkpoint is refused").to_string();
     assert!(e.contains("checkpoint.json") && e.contains("checksum"), "{e}");
-    teachers.stop().await;
+    teachers.stop().await.unwrap();
 }

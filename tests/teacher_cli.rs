@@ -142,6 +142,6 @@ async fn config_file_environment_and_client_subcommands() {
     assert!(rc == 1 && err.contains("FAILED_PRECONDITION"), "{err}");
 
     let mut teacher = teacher;
-    teacher.signal(libc::SIGTERM);
-    assert!(teacher.child.wait().await.unwrap().success());
+    teacher.process.signal(libc::SIGTERM);
+    assert!(teacher.process.wait().await.unwrap().success());
 }

@@ -4,8 +4,8 @@
 
 mod common;
 
-use common::{ask, fingerprint, spawn_teacher};
-use policy_advice::proto::v1::BudgetRequest;
+use common::{ask, client_of, fingerprint, spawn_teacher};
+use policy_advice::teacher::proto::v1::BudgetRequest;
 use std::collections::{HashMap, HashSet};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
@@ -23,7 +23,7 @@ async fn sigkill_under_load_loses_no_answered_charge_and_retries_are_free() {
     let args = ["--domain", "combination-lock:n=99", "--budget", "states", "--ledger", ledger];
 
     let mut teacher = spawn_teacher(&args, &[]).await;
-    let fp = fingerprint(&mut teacher.client().await).await;
+    let fp = fingerprint(&mut client_of(&teacher.url(), None).await).await;
 
     // 32 clients on their own connections; client c asks student c % 8 the states s with
     // s % 4 == c / 8, so every (student, state) pair is asked by exactly one client.
@@ -34,7 +34,7 @@ async fn sigkill_under_load_loses_no_answered_charge_and_retries_are_free() {
     let kill_tx = Arc::new(Mutex::new(Some(kill_tx)));
     let mut tasks = Vec::new();
     for c in 0..CLIENTS {
-        let mut client = teacher.client().await;
+        let mut client = client_of(&teacher.url(), None).await;
         let (fp, received, attempted, count, kill_tx) =
             (fp.clone(), received.clone(), attempted.clone(), count.clone(), kill_tx.clone());
         tasks.push(tokio::spawn(async move {
@@ -58,8 +58,8 @@ async fn sigkill_under_load_loses_no_answered_charge_and_retries_are_free() {
         }));
     }
     kill_rx.await.unwrap();
-    teacher.child.start_kill().unwrap(); // SIGKILL
-    let status = teacher.child.wait().await.unwrap();
+    teacher.process.signal(libc::SIGKILL);
+    let status = teacher.process.wait().await.unwrap();
     assert!(!status.success(), "the teacher was killed: {status:?}");
     for t in tasks {
         t.await.unwrap();
@@ -76,7 +76,7 @@ async fn sigkill_under_load_loses_no_answered_charge_and_retries_are_free() {
 
     // Restart on the same ledger.
     let mut teacher = spawn_teacher(&args, &[]).await;
-    let mut client = teacher.client().await;
+    let mut client = client_of(&teacher.url(), None).await;
     for student in 0..STUDENTS {
         let b = client.budget(BudgetRequest { student_id: format!("s{student}") }).await.unwrap().into_inner();
         let got = received.keys().filter(|k| k.0 == student).count() as u64;
@@ -111,7 +111,7 @@ async fn sigkill_under_load_loses_no_answered_charge_and_retries_are_free() {
 
     // SIGTERM: a clean exit with the ledger closed.
     drop(client);
-    teacher.signal(libc::SIGTERM);
-    let status = teacher.child.wait().await.unwrap();
+    teacher.process.signal(libc::SIGTERM);
+    let status = teacher.process.wait().await.unwrap();
     assert!(status.success(), "{status:?}");
 }

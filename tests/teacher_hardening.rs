@@ -5,11 +5,11 @@
 mod common;
 
 use common::{ask, fingerprint, start};
-use policy_advice::ledger::{FaultSwitch, Ledger, LedgerMeta, LedgerOptions};
-use policy_advice::policies::PolicyKind;
-use policy_advice::proto::v1::{AdviseBatchRequest, AdviseRequest, BudgetRequest};
-use policy_advice::service::client::connect;
-use policy_advice::service::{BudgetSpec, Teacher, TeacherConfig};
+use policy_advice::task::policies::PolicyKind;
+use policy_advice::teacher::client::connect;
+use policy_advice::teacher::ledger::{FaultSwitch, Ledger, LedgerMeta, LedgerOptions};
+use policy_advice::teacher::proto::v1::{AdviseBatchRequest, AdviseRequest, BudgetRequest};
+use policy_advice::teacher::{BudgetSpec, Teacher, TeacherConfig};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tonic::Code;

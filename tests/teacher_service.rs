@@ -4,10 +4,12 @@
 mod common;
 
 use common::{ask, fingerprint, start, Pki};
-use policy_advice::policies::PolicyKind;
-use policy_advice::proto::v1::{advise_result, AdviseBatchRequest, AdviseRequest, BudgetRequest, DescribeRequest};
-use policy_advice::service::client::{connect, teacher_client};
-use policy_advice::service::{BudgetSpec, Teacher, TeacherConfig, TlsPem, TokenMap};
+use policy_advice::task::policies::PolicyKind;
+use policy_advice::teacher::client::{connect, teacher_client};
+use policy_advice::teacher::proto::v1::{
+    advise_result, AdviseBatchRequest, AdviseRequest, BudgetRequest, DescribeRequest,
+};
+use policy_advice::teacher::{BudgetSpec, Teacher, TeacherConfig, TlsPem, TokenMap};
 use std::collections::HashMap;
 use std::sync::Arc;
 use tonic::Code;
@@ -29,7 +31,7 @@ async fn describe_health_and_reflection_answer() {
     let t = start(config(&dir, "combination-lock:n=5", BudgetSpec::States)).await;
     let mut c = t.client().await;
     let d = c.describe(DescribeRequest {}).await.unwrap().into_inner();
-    let mdp = policy_advice::domains::load("combination-lock:n=5").unwrap();
+    let mdp = policy_advice::task::domains::load("combination-lock:n=5").unwrap();
     assert_eq!(d.fingerprint, mdp.fingerprint());
     assert_eq!((d.task.as_str(), d.states, d.actions), ("combination-lock:n=5", 6, 2));
     assert_eq!((d.policy.as_str(), d.default_budget, d.tokens_required), ("optimal", 6, false));
@@ -145,8 +147,8 @@ async fn reasks_are_free_and_exactly_budget_states_are_answered() {
     let t = start(config(&dir, "combination-lock:n=9", BudgetSpec::Fixed(4))).await;
     let mut c = t.client().await;
     let fp = fingerprint(&mut c).await;
-    let mdp = policy_advice::domains::load("combination-lock:n=9").unwrap();
-    let sol = policy_advice::solver::solve(&mdp, &Default::default()).unwrap();
+    let mdp = policy_advice::task::domains::load("combination-lock:n=9").unwrap();
+    let sol = policy_advice::task::solver::solve(&mdp, &Default::default()).unwrap();
 
     let mut answered = Vec::new();
     for s in [3u64, 7, 0, 9] {
@@ -345,7 +347,7 @@ async fn tokens_isolate_students() {
         TokenMap::from_toml_str("[tokens]\n\"tok-alice\" = \"alice\"\n\"tok-bob\" = \"bob\"\n", "t.toml").unwrap(),
     );
     let t = start(cfg).await;
-    let fp = policy_advice::domains::load("combination-lock:n=5").unwrap().fingerprint().to_string();
+    let fp = policy_advice::task::domains::load("combination-lock:n=5").unwrap().fingerprint().to_string();
 
     // No token, an unknown token, a malformed header: UNAUTHENTICATED, on every RPC.
     for token in [None, Some("tok-mallory")] {
@@ -357,7 +359,8 @@ async fn tokens_isolate_students() {
         assert_eq!(code(c.advise_batch(batch).await).0, Code::Unauthenticated);
         assert_eq!(code(c.advise_stream(tokio_stream::iter(vec![ask("", &fp, 0)])).await).0, Code::Unauthenticated);
     }
-    let mut raw = policy_advice::proto::v1::teacher_client::TeacherClient::new(connect(&t.url(), None).await.unwrap());
+    let mut raw =
+        policy_advice::teacher::proto::v1::teacher_client::TeacherClient::new(connect(&t.url(), None).await.unwrap());
     let mut req = tonic::Request::new(BudgetRequest { student_id: String::new() });
     req.metadata_mut().insert("authorization", "Basic tok-alice".parse().unwrap());
     assert_eq!(code(raw.budget(req).await).0, Code::Unauthenticated);
@@ -398,7 +401,7 @@ async fn tokens_isolate_students() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tls_and_mutual_tls() {
     let pki = Pki::new();
-    let fp = policy_advice::domains::load("combination-lock:n=5").unwrap().fingerprint().to_string();
+    let fp = policy_advice::task::domains::load("combination-lock:n=5").unwrap().fingerprint().to_string();
 
     // TLS: a client that trusts the CA gets answers; plaintext and untrusting clients do not.
     let dir = tempfile::tempdir().unwrap();

@@ -15,11 +15,11 @@
 pub mod page;
 pub mod remote;
 
-use crate::advisor::Advisor;
-use crate::experiment::{csv::to_csv, Experiment, ExperimentError, RunArgs};
-use crate::measures::IterationRecord;
-use crate::mixing::{MixingError, MixingRun};
-use crate::seeding;
+use crate::lab::experiment::{csv::to_csv, Experiment, ExperimentError, RunArgs};
+use crate::learn::advisor::Advisor;
+use crate::learn::measures::IterationRecord;
+use crate::learn::mixing::{MixingError, MixingRun};
+use crate::task::seeding;
 use remote::{RemoteAdvisor, RemoteError, RemoteOptions, TeacherStatus};
 use serde::Serialize;
 use std::io::Write;
@@ -247,7 +247,7 @@ where
     // Every teacher would refuse an invalid id (with tokens an empty one defers to the token).
     let id = &config.remote.student_id;
     if config.remote.token.is_none() || !id.is_empty() {
-        crate::service::auth::check_student_id(id)
+        crate::teacher::auth::check_student_id(id)
             .map_err(|e| StudentError::StudentId(e.trim_start_matches("student_id ").to_string()))?;
     }
     let mut args = config.learner.clone();

@@ -4,7 +4,7 @@
 //! reloads it every two seconds until the run is done.
 
 use super::Status;
-use crate::measures::IterationRecord;
+use crate::learn::measures::IterationRecord;
 use std::fmt::Write;
 
 /// One point of the curve the page draws (kept small: the page needs no per-step data).

@@ -32,9 +32,9 @@
 //! A failed lookup keeps the current set (a resolver hiccup must not drop every teacher); a
 //! successful empty answer drops them all. At most [`Discovery::max_teachers`] slots are made.
 
-use crate::advisor::{Advisor, Reply};
-use crate::proto::v1::{AdviseRequest, DescribeRequest};
-use crate::service::client::{connect, teacher_client, Client, ClientError, ClientTls};
+use crate::learn::advisor::{Advisor, Reply};
+use crate::teacher::client::{connect, teacher_client, Client, ClientError, ClientTls};
+use crate::teacher::proto::v1::{AdviseRequest, DescribeRequest};
 use futures_util::stream::{FuturesUnordered, StreamExt};
 use serde::Serialize;
 use std::collections::HashMap;
@@ -381,7 +381,7 @@ impl RemoteAdvisor {
         if addrs.is_empty() && discovery.is_none() {
             return Err(RemoteError::NoTeachers);
         }
-        crate::service::client::BearerToken::new(options.token.as_deref())?;
+        crate::teacher::client::BearerToken::new(options.token.as_deref())?;
         let mut advisor = RemoteAdvisor {
             runtime: Handle::current(),
             options,

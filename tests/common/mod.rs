@@ -2,20 +2,16 @@
 //! the real `teacher` binary as a child process, and test certificates.
 #![allow(dead_code)]
 
-use policy_advice::proto::v1::{AdviseRequest, DescribeRequest};
-use policy_advice::service::client::{connect, teacher_client, Client, ClientTls};
-use policy_advice::service::{serve, ServeError, TeacherConfig};
+use policy_advice::teacher::client::{connect, teacher_client, Client, ClientTls};
+use policy_advice::teacher::harness::{TeacherLaunch, TeacherPool, TeacherProcess};
+use policy_advice::teacher::proto::v1::{AdviseRequest, DescribeRequest};
+use policy_advice::teacher::TeacherConfig;
 use std::net::SocketAddr;
-use tokio::io::{AsyncBufReadExt, BufReader};
-use tokio::net::TcpListener;
-use tokio::sync::oneshot;
-use tokio::task::JoinHandle;
 
-/// An in-process teacher serving on a real socket.
+/// An in-process teacher serving on a real socket (a [`TeacherPool`] of one).
 pub struct Running {
     pub addr: SocketAddr,
-    stop: Option<oneshot::Sender<()>>,
-    handle: JoinHandle<Result<(), ServeError>>,
+    pool: TeacherPool,
 }
 
 impl Running {
@@ -29,27 +25,25 @@ impl Running {
     }
 
     pub async fn client_with(&self, token: Option<&str>) -> Client {
-        teacher_client(connect(&self.url(), None).await.expect("connect"), token).expect("client")
+        client_of(&self.url(), token).await
     }
 
     /// Signal shutdown and wait until the teacher has stopped and closed its ledger.
-    pub async fn stop(mut self) {
-        if let Some(tx) = self.stop.take() {
-            let _ = tx.send(());
-        }
-        (&mut self.handle).await.expect("serve task").expect("serve");
+    pub async fn stop(self) {
+        self.pool.stop().await.expect("serve");
     }
+}
+
+/// A plaintext client of the teacher at `url`.
+pub async fn client_of(url: &str, token: Option<&str>) -> Client {
+    teacher_client(connect(url, None).await.expect("connect"), token).expect("client")
 }
 
 /// Start `serve` on 127.0.0.1:0.
 pub async fn start(config: TeacherConfig) -> Running {
-    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
-    let addr = listener.local_addr().unwrap();
-    let (tx, rx) = oneshot::channel::<()>();
-    let handle = tokio::spawn(serve(listener, config, async move {
-        let _ = rx.await;
-    }));
-    Running { addr, stop: Some(tx), handle }
+    let pool = TeacherPool::start([config]).await.expect("bind");
+    let addr = pool.urls()[0].strip_prefix("http://").unwrap().parse().unwrap();
+    Running { addr, pool }
 }
 
 /// The fingerprint a teacher reports.
@@ -113,69 +107,15 @@ impl Pki {
     }
 }
 
-/// The real `teacher` binary, serving on 127.0.0.1:0; killed (SIGKILL) if dropped.
-pub struct Binary {
-    pub child: tokio::process::Child,
-    pub addr: SocketAddr,
-}
-
 pub fn teacher_exe() -> &'static str {
     env!("CARGO_BIN_EXE_teacher")
 }
 
-/// Spawn `teacher serve --listen 127.0.0.1:0 <args>` and wait for its "listening on" line.
-pub async fn spawn_teacher(args: &[&str], envs: &[(&str, &str)]) -> Binary {
-    let mut cmd = tokio::process::Command::new(teacher_exe());
-    cmd.arg("serve").arg("--listen").arg("127.0.0.1:0").args(args).args(["--log", "warn"]);
-    for (k, v) in envs {
-        cmd.env(k, v);
-    }
-    let mut child = cmd
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .kill_on_drop(true)
-        .spawn()
-        .expect("spawn teacher");
-    let stdout = child.stdout.take().unwrap();
-    let mut lines = BufReader::new(stdout).lines();
-    let addr = loop {
-        match lines.next_line().await.expect("read stdout") {
-            Some(line) => {
-                if let Some(a) = line.strip_prefix("listening on ") {
-                    break a.parse().expect("address");
-                }
-            }
-            None => {
-                let mut err = String::new();
-                if let Some(mut e) = child.stderr.take() {
-                    use tokio::io::AsyncReadExt;
-                    let _ = e.read_to_string(&mut err).await;
-                }
-                panic!("teacher exited before listening: {err}");
-            }
-        }
-    };
-    // Keep reading stdout and stderr so the child never blocks on a full pipe.
-    tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
-    if let Some(mut e) = child.stderr.take() {
-        tokio::spawn(async move { tokio::io::copy(&mut e, &mut tokio::io::sink()).await });
-    }
-    Binary { child, addr }
-}
-
-impl Binary {
-    pub fn url(&self) -> String {
-        format!("http://{}", self.addr)
-    }
-
-    pub async fn client(&self) -> Client {
-        teacher_client(connect(&self.url(), None).await.expect("connect"), None).unwrap()
-    }
-
-    /// Send a signal to the child.
-    pub fn signal(&self, sig: i32) {
-        let pid = self.child.id().expect("running child") as libc::pid_t;
-        // SAFETY: kill(2) on the pid of our own child, not yet reaped.
-        assert_eq!(unsafe { libc::kill(pid, sig) }, 0);
-    }
+/// Spawn `teacher serve --listen 127.0.0.1:0 --log warn <args>` and wait for its address.
+pub async fn spawn_teacher(args: &[&str], envs: &[(&str, &str)]) -> TeacherProcess {
+    let launch = envs.iter().fold(
+        TeacherLaunch::new(teacher_exe()).args(["--listen", "127.0.0.1:0"]).args(args).args(["--log", "warn"]),
+        |l, (k, v)| l.env(k, v),
+    );
+    launch.spawn().await.expect("spawn teacher")
 }

@@ -1,0 +1,543 @@
+//! `experiment figure1`: the paper's Figure 1. For each domain (combination lock, grid world,
+//! Block Dude): the mixing loop with 10 optimal, 10 worst and 10 random teachers, under each of
+//! REGAL.C's tie rules (`--ties`, default both: advice-consistent, then least-tried); REGAL.C
+//! alone; the optimal policy; RLPA with each teacher group; averaged over trials with standard
+//! errors.
+//!
+//! * `--horizon paper` (default): 10 iterations of 200 steps, beta_i = 0.5^i, delta = 0.8,
+//!   H = 1000, budgets |S| (docs/design.md §6).
+//! * `--horizon long`: 20 iterations of 5,000 steps (100,000 steps; a fixed iteration length,
+//!   so the mixing loop replans REGAL.C 20 times, Algorithm 3; REGAL.C alone still replans on
+//!   UCRL2's doubling rule inside). `--iterations` / `--steps` override either horizon.
+//! * `--transport grpc`: every teacher of the mixing loop is a real gRPC teacher server
+//!   ([`crate::teacher::serve`]) on its own `127.0.0.1:0` port with its own ledger, and each trial's
+//!   student talks to them through [`crate::student::remote::RemoteAdvisor`] (the student daemon's
+//!   advisor) with `early_close: false`, so every teacher is asked and charged exactly as
+//!   in-process. One set of servers per (domain, group, distinct policy set): optimal and worst
+//!   groups share one set over all trials; random groups, whose ten policies are drawn from each
+//!   trial's seed, get one set per trial. Each trial is its own student id, so budgets are per
+//!   trial. The mixing run itself is seeded with the same trial seed as in-process, so the two
+//!   transports give byte-identical CSVs (tested). REGAL.C, the optimal policy and RLPA do not
+//!   ask teachers per state (RLPA executes whole policies) and run in-process in both transports.
+//!
+//! Outputs in `--out`: `curves.csv` (every trial and iteration, the columns of `experiment run`),
+//! `average_reward.{csv,svg,png}` (mean ± s.e. per iteration, one panel per domain, lambda* as a
+//! reference line), `regret.{csv,svg,png}` (cumulative regret against steps on log-log axes with
+//! a sqrt(T) guide), `summary.{csv,md}` (final-iteration average reward and regret against
+//! lambda*) and `manifest.json`.
+
+use super::manifest::{trial_seeds, Manifest};
+use super::{
+    invalid, paper_args, per_iteration, progress, series, setting_label, write_file, EvalError, SettingResult,
+};
+use crate::lab::experiment::{csv::to_csv, teachers, Experiment, Method};
+use crate::lab::plot::{self, Panel};
+use crate::learn::measures::IterationRecord;
+use crate::learn::mixing::MixingRun;
+use crate::learn::regal::TieBreak;
+use crate::student::remote::{RemoteAdvisor, RemoteOptions};
+use crate::teacher::harness::TeacherPool;
+use crate::teacher::{BudgetSpec, TeacherConfig};
+use serde_json::json;
+use std::collections::HashMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// The three domains of the paper.
+pub const DOMAINS: [&str; 3] = ["combination-lock", "grid-world", "block-dude"];
+/// The paper's three teacher groups.
+pub const GROUPS: [&str; 3] = ["optimal:10", "worst:10", "random:10"];
+
+/// How the mixing loop reaches its teachers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Transport {
+    /// In-process teachers ([`crate::learn::advisor::LocalAdvisor`]).
+    Local,
+    /// Teacher servers on loopback, students over gRPC.
+    Grpc,
+}
+
+impl FromStr for Transport {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "local" => Ok(Transport::Local),
+            "grpc" => Ok(Transport::Grpc),
+            _ => Err(format!("{s:?}: expected local or grpc")),
+        }
+    }
+}
+
+impl std::fmt::Display for Transport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Transport::Local => "local",
+            Transport::Grpc => "grpc",
+        })
+    }
+}
+
+/// Settings of `experiment figure1`.
+#[derive(Clone, Debug)]
+pub struct Figure1Options {
+    /// Domain specs (default: the paper's three).
+    pub domains: Vec<String>,
+    /// Teacher groups (default: the paper's three).
+    pub groups: Vec<String>,
+    /// The tie rules the mixing loop runs under, one set of settings each (default: both).
+    pub ties: Vec<TieBreak>,
+    /// The student's own learner (`regal`, `rmax:<m>`), for the mixing loop and REGAL.C alone.
+    pub learner: String,
+    /// Transport of the mixing loop's teachers.
+    pub transport: Transport,
+    /// Trials per setting.
+    pub trials: usize,
+    /// Seed of the whole figure.
+    pub seed: u64,
+    /// Trials run in parallel (in-process settings; results do not depend on it).
+    pub jobs: usize,
+    /// `paper` or `long`.
+    pub horizon: String,
+    /// Override of the horizon's iterations.
+    pub iterations: Option<usize>,
+    /// Override of the horizon's steps per iteration.
+    pub steps: Option<u64>,
+    /// Output folder.
+    pub out: PathBuf,
+    /// Progress bar on stderr.
+    pub progress: bool,
+    /// The command line recorded in the manifest.
+    pub command: String,
+}
+
+impl Default for Figure1Options {
+    fn default() -> Self {
+        Figure1Options {
+            domains: DOMAINS.iter().map(|s| s.to_string()).collect(),
+            groups: GROUPS.iter().map(|s| s.to_string()).collect(),
+            ties: vec![TieBreak::Advice, TieBreak::LeastTried],
+            learner: "regal".into(),
+            transport: Transport::Local,
+            trials: 10,
+            seed: 0,
+            jobs: 1,
+            horizon: "paper".into(),
+            iterations: None,
+            steps: None,
+            out: PathBuf::from("results/figure1"),
+            progress: false,
+            command: String::new(),
+        }
+    }
+}
+
+impl Figure1Options {
+    /// Iterations and steps per iteration of the chosen horizon (with the overrides).
+    pub fn schedule(&self) -> Result<(usize, u64), EvalError> {
+        let (i, s) = match self.horizon.as_str() {
+            "paper" => (10, 200),
+            "long" => (20, 5_000),
+            h => return Err(invalid("horizon", format!("{h:?}: expected paper or long"))),
+        };
+        Ok((self.iterations.unwrap_or(i), self.steps.unwrap_or(s)))
+    }
+
+    /// The (method, teachers) settings of one domain, in the figure's order.
+    pub fn settings(&self) -> Vec<Setting> {
+        let setting = |method: &str, group: &str, ties| Setting { method: method.into(), group: group.into(), ties };
+        let mut v: Vec<Setting> =
+            self.ties.iter().flat_map(|&t| self.groups.iter().map(move |g| setting("ours", g, t))).collect();
+        v.push(setting("regal", "optimal:10", TieBreak::LeastTried));
+        v.push(setting("optimal", "optimal:10", TieBreak::Advice));
+        v.extend(self.groups.iter().map(|g| setting("rlpa", g, TieBreak::Advice)));
+        v
+    }
+}
+
+/// One curve of the figure: a method, its teacher group and the mixing loop's tie rule.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Setting {
+    /// `ours`, `regal`, `optimal` or `rlpa`.
+    pub method: String,
+    /// The teacher group.
+    pub group: String,
+    /// REGAL.C's tie rule in the mixing loop (REGAL.C alone always breaks ties least-tried).
+    pub ties: TieBreak,
+}
+
+impl Setting {
+    /// The label in tables and legends; the mixing loop's least-tried runs say so.
+    pub fn label(&self) -> String {
+        let label = setting_label(&self.method, &self.group);
+        if self.method == "ours" && self.ties == TieBreak::LeastTried {
+            format!("{label} (least-tried ties)")
+        } else {
+            label
+        }
+    }
+}
+
+/// The command line of `experiment figure1`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct Figure1Args {
+    /// local (in-process teachers) or grpc (teacher servers on loopback, students over gRPC).
+    #[arg(long, default_value = "local")]
+    pub transport: Transport,
+    /// Trials per setting.
+    #[arg(long, default_value_t = 10)]
+    pub trials: usize,
+    /// Output folder.
+    #[arg(long, default_value = "results/figure1")]
+    pub out: PathBuf,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Trials in parallel (in-process settings).
+    #[arg(long, default_value_t = 1)]
+    pub jobs: usize,
+    /// paper (10 x 200 steps) or long (20 x 5,000 steps).
+    #[arg(long, default_value = "paper")]
+    pub horizon: String,
+    /// Override the horizon's iterations.
+    #[arg(long)]
+    pub iterations: Option<usize>,
+    /// Override the horizon's steps per iteration.
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Domains (default: the paper's three).
+    #[arg(long = "domain", default_values = DOMAINS)]
+    pub domains: Vec<String>,
+    /// Teacher groups (default: the paper's three).
+    #[arg(long = "teachers", default_values = GROUPS)]
+    pub groups: Vec<String>,
+    /// REGAL.C's tie rules for the mixing loop, one set of settings each.
+    #[arg(long, value_enum, value_delimiter = ',', default_values = ["advice", "least-tried"])]
+    pub ties: Vec<TieBreak>,
+    /// The student's own learner: regal or rmax:<m> (see `experiment run --help`).
+    #[arg(long, default_value = "regal")]
+    pub learner: String,
+    /// Hide the progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+impl Figure1Args {
+    /// The options these arguments select, with `command` recorded in the manifest.
+    pub fn options(&self, command: &str) -> Figure1Options {
+        Figure1Options {
+            domains: self.domains.clone(),
+            groups: self.groups.clone(),
+            ties: self.ties.clone(),
+            learner: self.learner.clone(),
+            transport: self.transport,
+            trials: self.trials,
+            seed: self.seed,
+            jobs: self.jobs,
+            horizon: self.horizon.clone(),
+            iterations: self.iterations,
+            steps: self.steps,
+            out: self.out.clone(),
+            progress: !self.quiet,
+            command: command.into(),
+        }
+    }
+}
+
+/// The figure's results: per domain, its settings' results.
+#[derive(Clone, Debug)]
+pub struct Figure1 {
+    /// (domain spec, results in [`Figure1Options::settings`] order).
+    pub domains: Vec<(String, Vec<SettingResult>)>,
+    /// Files written.
+    pub files: Vec<PathBuf>,
+    /// The summary table (markdown).
+    pub summary: String,
+    /// Wall time of the runs (seconds, outputs excluded).
+    pub run_seconds: f64,
+}
+
+/// Run the figure and write its outputs.
+pub fn run(o: &Figure1Options) -> Result<Figure1, EvalError> {
+    let manifest = Manifest::start(o.command.clone());
+    if o.trials == 0 {
+        return Err(invalid("trials", "must be at least 1"));
+    }
+    if o.jobs == 0 {
+        return Err(invalid("jobs", "must be at least 1"));
+    }
+    let (iterations, steps) = o.schedule()?;
+    let settings = o.settings();
+    // Validate every setting before any work.
+    let mut experiments = Vec::new();
+    // Every setting runs with the same learner settings; the manifest records them.
+    let mut used = None;
+    for d in &o.domains {
+        let mut row = Vec::new();
+        for st in &settings {
+            let mut a = paper_args(d, &st.method, &st.group, o.trials, o.seed);
+            a.learner.ties = st.ties;
+            a.learner.learner = o.learner.clone();
+            a.learner.iterations = iterations;
+            a.learner.steps = steps;
+            a.jobs = o.jobs;
+            row.push(Experiment::from_args(&a)?);
+            used.get_or_insert(a);
+        }
+        experiments.push((d.clone(), row));
+    }
+    let runtime = match o.transport {
+        Transport::Grpc => Some(tokio::runtime::Runtime::new().map_err(|e| EvalError::Transport(e.to_string()))?),
+        Transport::Local => None,
+    };
+    let ledgers = o.out.join(".ledgers");
+    let total = (o.domains.len() * settings.len() * o.trials) as u64;
+    let bar = progress(total, o.progress, "trials");
+    let clock = std::time::Instant::now();
+    let mut domains = Vec::new();
+    for (di, (d, row)) in experiments.into_iter().enumerate() {
+        let mut results = Vec::new();
+        for (si, exp) in row.into_iter().enumerate() {
+            let label = settings[si].label();
+            bar.set_message(format!("{d}: {label}"));
+            let curves = match (&runtime, exp.method) {
+                (Some(rt), Method::Ours) => {
+                    let dir = ledgers.join(format!("d{di}-s{si}"));
+                    let r = rt.block_on(grpc_curves(&exp, &d, &dir, &bar));
+                    let _ = std::fs::remove_dir_all(&dir);
+                    r?
+                }
+                _ => {
+                    let c = exp.run_trials()?;
+                    bar.inc(o.trials as u64);
+                    c
+                }
+            };
+            results.push(SettingResult { label, experiment: exp, curves });
+        }
+        domains.push((d, results));
+    }
+    let run_seconds = clock.elapsed().as_secs_f64();
+    // The tie rule each setting's REGAL.C used (none for methods without REGAL.C).
+    let tie_rules: Vec<_> = domains
+        .first()
+        .map(|(_, results)| results.iter().map(|r| r.experiment.tie_rule()).collect())
+        .unwrap_or_default();
+    bar.finish_and_clear();
+    drop(runtime);
+    let _ = std::fs::remove_dir_all(&ledgers);
+    let mut fig = Figure1 { domains, files: Vec::new(), summary: String::new(), run_seconds };
+    write_outputs(o, &mut fig, iterations, steps)?;
+    let config = json!({
+        "command": "figure1",
+        "domains": o.domains,
+        "groups": o.groups,
+        "settings": settings
+            .iter()
+            .zip(&tie_rules)
+            .map(|(st, ties)| json!({"method": st.method, "teachers": st.group, "ties": ties}))
+            .collect::<Vec<_>>(),
+        "transport": o.transport.to_string(),
+        "horizon": o.horizon,
+        "iterations": iterations,
+        "steps": steps,
+        "trials": o.trials,
+        "jobs": o.jobs,
+        "budget": used.as_ref().map(|a| a.budget.clone()),
+        "grand_teacher": used.as_ref().map(|a| a.grand_teacher.clone()),
+        "run_seconds": run_seconds,
+    });
+    let config = match &used {
+        Some(a) => super::with_fields(config, &a.learner),
+        None => config,
+    };
+    let path = o.out.join("manifest.json");
+    manifest.finish(&path, config, trial_seeds(o.seed, o.trials))?;
+    fig.files.push(path);
+    Ok(fig)
+}
+
+/// The mixing loop's trials of `exp` with its teachers as gRPC servers on loopback.
+async fn grpc_curves(
+    exp: &Experiment,
+    domain: &str,
+    ledgers: &Path,
+    bar: &indicatif::ProgressBar,
+) -> Result<Vec<Vec<IterationRecord>>, EvalError> {
+    let transport = |e: &dyn std::fmt::Display| EvalError::Transport(e.to_string());
+    let _ = std::fs::remove_dir_all(ledgers);
+    std::fs::create_dir_all(ledgers)
+        .map_err(|e| EvalError::File { path: ledgers.display().to_string(), message: e.to_string() })?;
+    let mut pool = TeacherPool::default();
+    let curves = trials_over_grpc(exp, domain, ledgers, bar, &mut pool).await;
+    let stopped = pool.stop().await.map_err(|e| transport(&e));
+    let curves = curves?;
+    stopped?;
+    Ok(curves)
+}
+
+/// The trials of [`grpc_curves`]; each distinct teacher set is started once, in `pool`.
+async fn trials_over_grpc(
+    exp: &Experiment,
+    domain: &str,
+    ledgers: &Path,
+    bar: &indicatif::ProgressBar,
+    pool: &mut TeacherPool,
+) -> Result<Vec<Vec<IterationRecord>>, EvalError> {
+    let transport = |e: &dyn std::fmt::Display| EvalError::Transport(e.to_string());
+    let mut sets: HashMap<Vec<String>, Vec<String>> = HashMap::new();
+    let mut curves = Vec::new();
+    for trial in 0..exp.trials {
+        let seed = crate::task::seeding::trial_seed(exp.seed, trial as u64);
+        let kinds = teachers::group_kinds(&exp.group, seed).map_err(|e| invalid("teachers", e.to_string()))?;
+        let key: Vec<String> = kinds.iter().map(ToString::to_string).collect();
+        if !sets.contains_key(&key) {
+            let mut addrs = Vec::new();
+            for kind in &kinds {
+                let ledger = ledgers.join(format!("teacher-{}.redb", pool.urls().len()));
+                let mut config = TeacherConfig::new(domain, kind.clone(), ledger);
+                config.budget = BudgetSpec::Fixed(exp.budget);
+                addrs.push(pool.add(config).await.map_err(|e| transport(&e))?);
+            }
+            sets.insert(key.clone(), addrs);
+        }
+        let addrs = sets[&key].clone();
+        let options = RemoteOptions {
+            student_id: format!("figure1-trial-{trial}"),
+            deadline: Duration::from_secs(30),
+            early_close: false,
+            ..RemoteOptions::default()
+        };
+        let advisor = RemoteAdvisor::connect(&addrs, exp.mdp.name(), exp.mdp.fingerprint(), options)
+            .await
+            .map_err(|e| transport(&e))?;
+        let (mdp, config) = (Arc::clone(&exp.mdp), exp.mixing.clone());
+        let run = tokio::task::spawn_blocking(move || -> Result<Vec<IterationRecord>, EvalError> {
+            let mut advisor = advisor;
+            let mut run = MixingRun::new(mdp, config, seed).map_err(crate::lab::experiment::ExperimentError::from)?;
+            Ok(run.run_to_end(&mut advisor).map_err(crate::lab::experiment::ExperimentError::from)?.to_vec())
+        })
+        .await;
+        curves.push(run.map_err(|e| transport(&e))??);
+        bar.inc(1);
+    }
+    Ok(curves)
+}
+
+/// The CSV of every trial of every setting (one header).
+pub fn curves_csv(fig: &Figure1) -> String {
+    let mut out = String::new();
+    for (_, results) in &fig.domains {
+        for r in results {
+            let text = to_csv(&r.experiment, &r.curves);
+            if out.is_empty() {
+                out.push_str(&text);
+            } else {
+                out.push_str(text.split_once('\n').map_or("", |(_, rows)| rows));
+            }
+        }
+    }
+    out
+}
+
+fn write_outputs(o: &Figure1Options, fig: &mut Figure1, iterations: usize, steps: u64) -> Result<(), EvalError> {
+    let f = crate::lab::experiment::csv::field;
+    let path = o.out.join("curves.csv");
+    write_file(&path, &curves_csv(fig))?;
+    fig.files.push(path);
+
+    let mut avg_csv = String::from(
+        "domain,setting,method,teachers,iteration,cumulative_steps,mean_average_reward,se,lambda_star,trials\n",
+    );
+    let mut reg_csv =
+        String::from("domain,setting,method,teachers,iteration,cumulative_steps,mean_cumulative_regret,se,trials\n");
+    let mut sum_csv = String::from(
+        "domain,setting,method,teachers,final_average_reward,se,lambda_star,gap_to_lambda_star,cumulative_regret,regret_se,trials\n",
+    );
+    let mut md = format!(
+        "| domain | setting | final avg reward (iteration {iterations}) ± s.e. | λ* | gap | cumulative regret at T = {} ± s.e. |\n|---|---|---:|---:|---:|---:|\n",
+        iterations as u64 * steps
+    );
+    let mut avg_panels = Vec::new();
+    let mut reg_panels = Vec::new();
+    for (_, results) in &fig.domains {
+        let first = &results[0].experiment;
+        let lambda = first.lambda_star();
+        let name = first.mdp.name().to_string();
+        let mut avg_panel = Panel {
+            title: name.clone(),
+            x_label: "iteration".into(),
+            y_label: "average reward per step".into(),
+            hlines: vec![("lambda*".into(), lambda)],
+            ..Default::default()
+        };
+        let mut reg_panel = Panel {
+            title: name.clone(),
+            x_label: "steps T".into(),
+            y_label: "cumulative regret".into(),
+            log_log: true,
+            sqrt_guide: true,
+            ..Default::default()
+        };
+        for r in results {
+            let e = &r.experiment;
+            let (m, t) = (e.method.to_string(), e.teachers_label().to_string());
+            let prefix = format!("{},{},{},{}", f(&name), f(&r.label), f(&m), f(&t));
+            let avg = per_iteration(&r.curves, |x| x.average_reward);
+            let reg = per_iteration(&r.curves, |x| x.regret(lambda));
+            for (i, ((ma, sa), (mr, sr))) in avg.iter().zip(&reg).enumerate() {
+                let cs = r.curves[0][i].cumulative_steps;
+                let _ = writeln!(avg_csv, "{prefix},{},{cs},{ma},{sa},{lambda},{}", i + 1, r.curves.len());
+                let _ = writeln!(reg_csv, "{prefix},{},{cs},{mr},{sr},{}", i + 1, r.curves.len());
+            }
+            if let (Some((ma, sa)), Some((mr, sr))) = (avg.last(), reg.last()) {
+                let _ = writeln!(sum_csv, "{prefix},{ma},{sa},{lambda},{},{mr},{sr},{}", ma - lambda, r.curves.len());
+                let _ = writeln!(
+                    md,
+                    "| {name} | {} | {ma:.4} ± {sa:.4} | {lambda:.4} | {:+.4} | {mr:.1} ± {sr:.1} |",
+                    r.label,
+                    ma - lambda
+                );
+            }
+            // Dashed: the references (optimal policy, RLPA) and the mixing loop's earlier tie rule.
+            let least_tried = e.method == Method::Ours && e.mixing.ties == TieBreak::LeastTried;
+            let dashed = e.method == Method::Optimal || e.method == Method::Rlpa || least_tried;
+            let mut s = series(&r.label, &r.curves, |x| x.iteration as f64, |x| x.average_reward);
+            s.dashed = dashed;
+            avg_panel.series.push(s);
+            let mut s = series(&r.label, &r.curves, |x| x.cumulative_steps as f64, |x| x.regret(lambda));
+            s.dashed = dashed;
+            reg_panel.series.push(s);
+        }
+        avg_panels.push(avg_panel);
+        reg_panels.push(reg_panel);
+    }
+    let mut what =
+        format!("{} trials, {iterations} x {steps} steps, seed {}, {} transport", o.trials, o.seed, o.transport);
+    if o.learner != "regal" {
+        // "REGAL.C" and "ours" then stand for this learner alone and in the mixing loop.
+        what.push_str(&format!(", learner {}", o.learner));
+    }
+    for (stem, text) in [("average_reward", &avg_csv), ("regret", &reg_csv), ("summary", &sum_csv)] {
+        let path = o.out.join(format!("{stem}.csv"));
+        write_file(&path, text)?;
+        fig.files.push(path);
+    }
+    let path = o.out.join("summary.md");
+    write_file(&path, &md)?;
+    fig.files.push(path);
+    fig.files.extend(plot::render(
+        &o.out.join("average_reward"),
+        &format!("Figure 1: average reward per iteration ({what})"),
+        &avg_panels,
+    )?);
+    fig.files.extend(plot::render(
+        &o.out.join("regret"),
+        &format!("Figure 1: cumulative regret, log-log ({what})"),
+        &reg_panels,
+    )?);
+    fig.summary = md;
+    Ok(())
+}

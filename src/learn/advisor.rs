@@ -1,0 +1,201 @@
+//! The seam between the student and its teachers: the [`Advisor`] trait, and [`LocalAdvisor`],
+//! in-process teachers with docs/design.md §4's budgets.
+//!
+//! The learning code (the grand teacher, the mixing loop) only ever talks to a `dyn Advisor`, so
+//! the gRPC client of the networked version implements this trait and nothing in the learner
+//! changes. The trait is synchronous and object-safe: the student daemon drives the learner from a
+//! blocking thread, and a network implementation blocks inside [`Advisor::ask_all`] until its
+//! per-round deadline.
+//!
+//! Charging rule (docs/design.md §4): the first query of a state costs one unit of the teacher's budget;
+//! asking the same state again returns the same action and costs nothing; once the budget is spent
+//! the teacher answers [`Reply::Exhausted`] for every state it was not already charged for.
+
+use crate::task::policies::Policy;
+use serde::{Deserialize, Serialize};
+
+/// One teacher's answer to "which action in state s?".
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Reply {
+    /// The teacher's action; `charged` says whether this query cost a unit of budget.
+    Action {
+        /// Global action id.
+        action: usize,
+        /// Whether this query was charged against the budget (false for a re-ask).
+        charged: bool,
+    },
+    /// The teacher's budget for this student is spent (a final answer for this state).
+    Exhausted,
+    /// The teacher did not answer (down, timed out, refused); asking again may work.
+    Unavailable(String),
+}
+
+/// A set of teachers the student can ask for advice, all at once.
+pub trait Advisor: Send {
+    /// Number of teachers.
+    fn n_teachers(&self) -> usize;
+
+    /// Ask every teacher at once; one reply per teacher, in configuration order.
+    fn ask_all(&mut self, state: usize) -> Vec<Reply>;
+
+    /// A short label per teacher (configuration order), for reports.
+    fn labels(&self) -> Vec<String> {
+        (0..self.n_teachers()).map(|i| format!("teacher-{i}")).collect()
+    }
+}
+
+/// An advisor with no teachers (REGAL.C alone).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct NoAdvisor;
+
+impl Advisor for NoAdvisor {
+    fn n_teachers(&self) -> usize {
+        0
+    }
+    fn ask_all(&mut self, _state: usize) -> Vec<Reply> {
+        Vec::new()
+    }
+}
+
+/// One in-process teacher: a deterministic policy, a budget and its ledger.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LocalTeacher {
+    /// Label shown in reports (the policy kind).
+    pub label: String,
+    /// The teacher's action per state.
+    actions: Vec<usize>,
+    /// Budget in units (one unit per distinct state asked).
+    budget: u64,
+    /// Units spent.
+    spent: u64,
+    /// Whether the student was already charged for each state.
+    charged: Vec<bool>,
+}
+
+impl LocalTeacher {
+    /// A teacher following `policy` with `budget` units.
+    pub fn new(policy: &Policy, budget: u64) -> Self {
+        LocalTeacher {
+            label: policy.kind.clone(),
+            actions: policy.actions.clone(),
+            budget,
+            spent: 0,
+            charged: vec![false; policy.actions.len()],
+        }
+    }
+
+    /// Answer a query for `state`, charging per docs/design.md §4.
+    pub fn ask(&mut self, state: usize) -> Reply {
+        let Some(&action) = self.actions.get(state) else {
+            return Reply::Unavailable(format!("state {state} is out of range ({} states)", self.actions.len()));
+        };
+        if self.charged[state] {
+            return Reply::Action { action, charged: false };
+        }
+        if self.spent >= self.budget {
+            return Reply::Exhausted;
+        }
+        self.spent += 1;
+        self.charged[state] = true;
+        Reply::Action { action, charged: true }
+    }
+
+    /// Units spent so far.
+    pub fn spent(&self) -> u64 {
+        self.spent
+    }
+
+    /// Units left.
+    pub fn left(&self) -> u64 {
+        self.budget.saturating_sub(self.spent)
+    }
+
+    /// The budget this teacher started with.
+    pub fn budget(&self) -> u64 {
+        self.budget
+    }
+
+    /// The teacher's policy (action per state).
+    pub fn actions(&self) -> &[usize] {
+        &self.actions
+    }
+}
+
+/// In-process teachers, each a [`Policy`] with its own budget and ledger. Serialisable, so a
+/// checkpoint of an in-process experiment holds the ledgers too.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LocalAdvisor {
+    teachers: Vec<LocalTeacher>,
+}
+
+impl LocalAdvisor {
+    /// Teachers following `policies`, each with `budget` units.
+    pub fn new(policies: &[Policy], budget: u64) -> Self {
+        LocalAdvisor { teachers: policies.iter().map(|p| LocalTeacher::new(p, budget)).collect() }
+    }
+
+    /// Teachers with individual budgets.
+    pub fn from_teachers(teachers: Vec<LocalTeacher>) -> Self {
+        LocalAdvisor { teachers }
+    }
+
+    /// The teachers, in configuration order.
+    pub fn teachers(&self) -> &[LocalTeacher] {
+        &self.teachers
+    }
+
+    /// Units spent per teacher.
+    pub fn spent(&self) -> Vec<u64> {
+        self.teachers.iter().map(|t| t.spent).collect()
+    }
+}
+
+impl Advisor for LocalAdvisor {
+    fn n_teachers(&self) -> usize {
+        self.teachers.len()
+    }
+
+    fn ask_all(&mut self, state: usize) -> Vec<Reply> {
+        self.teachers.iter_mut().map(|t| t.ask(state)).collect()
+    }
+
+    fn labels(&self) -> Vec<String> {
+        self.teachers.iter().map(|t| t.label.clone()).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn policy(actions: Vec<usize>) -> Policy {
+        Policy { kind: "test".into(), actions }
+    }
+
+    #[test]
+    fn first_query_charges_reasks_are_free_and_budget_runs_out() {
+        let mut t = LocalTeacher::new(&policy(vec![1, 0, 1]), 2);
+        assert_eq!(t.ask(0), Reply::Action { action: 1, charged: true });
+        assert_eq!(t.ask(0), Reply::Action { action: 1, charged: false });
+        assert_eq!(t.ask(1), Reply::Action { action: 0, charged: true });
+        assert_eq!(t.spent(), 2);
+        assert_eq!(t.ask(2), Reply::Exhausted);
+        // Already-charged states are still answered for free after the budget is spent.
+        assert_eq!(t.ask(1), Reply::Action { action: 0, charged: false });
+        assert_eq!(t.left(), 0);
+        assert!(matches!(t.ask(7), Reply::Unavailable(_)));
+    }
+
+    #[test]
+    fn ask_all_answers_in_configuration_order() {
+        let mut a = LocalAdvisor::new(&[policy(vec![0, 1]), policy(vec![1, 1])], 1);
+        assert_eq!(a.n_teachers(), 2);
+        let r = a.ask_all(0);
+        assert_eq!(r, vec![Reply::Action { action: 0, charged: true }, Reply::Action { action: 1, charged: true }]);
+        assert_eq!(a.ask_all(1), vec![Reply::Exhausted, Reply::Exhausted]);
+        assert_eq!(a.spent(), vec![1, 1]);
+        let json = serde_json::to_string(&a).unwrap();
+        let back: LocalAdvisor = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, a);
+    }
+}
