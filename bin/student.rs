@@ -42,7 +42,7 @@ enum Command {
 #[command(args_override_self = true)]
 struct RunCommand {
     /// Read flags from a TOML file (keys are the long flag names: `domain = "grid-world"`,
-    /// `teacher = ["http://127.0.0.1:50051"]`); flags on the command line win over the file.
+    /// `teacher = ["http://127.0.0.1:50051"]`); flags and environment variables win over the file.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
     /// The task: combination-lock[:n=..], grid-world[:map=..,p=..], block-dude, mdp:<file.json>.
@@ -254,7 +254,7 @@ fn try_main() -> Result<()> {
     let argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
     let run_cmd = Cli::command().find_subcommand("run").cloned().expect("run is a subcommand");
     let argv = if argv.get(1).is_some_and(|a| a == "run") {
-        policy_advice::settings::expand(argv, 2, &run_cmd)?
+        policy_advice::settings::expand(argv, 2, &run_cmd, None)?
     } else {
         argv
     };

@@ -2,8 +2,9 @@
 //! a teacher from the command line. A thin wrapper over `policy_advice::teacher`.
 
 use anyhow::{anyhow, bail, Context, Result};
-use clap::{Args, Parser, Subcommand};
+use clap::{Args, CommandFactory, Parser, Subcommand};
 use policy_advice::ops::bench::{self, BenchOptions};
+use policy_advice::settings::positive_secs;
 use policy_advice::task::policies::PolicyKind;
 use policy_advice::teacher::client::{connect, teacher_client, Client, ClientTls};
 use policy_advice::teacher::harness::{TeacherLaunch, TeacherProcess};
@@ -65,8 +66,8 @@ struct HealthArgs {
     #[arg(long, default_value = "advice.v1.Teacher")]
     service: String,
     /// Give up after this many seconds.
-    #[arg(long, default_value_t = 3.0)]
-    timeout_secs: f64,
+    #[arg(long, default_value = "3", value_parser = positive_secs)]
+    timeout_secs: Duration,
 }
 
 /// Settings of `teacher serve`. Precedence: flag, then environment variable, then the --config
@@ -122,12 +123,12 @@ struct ServeArgs {
     #[arg(long, env = "TEACHER_MAX_STREAMS_PER_CONNECTION", value_name = "N")]
     max_streams_per_connection: Option<u32>,
     /// Close an AdviseStream that sends no query for this many seconds [default: 60].
-    #[arg(long, env = "TEACHER_STREAM_IDLE_TIMEOUT_SECS", value_name = "SECS")]
-    stream_idle_timeout_secs: Option<f64>,
+    #[arg(long, env = "TEACHER_STREAM_IDLE_TIMEOUT_SECS", value_name = "SECS", value_parser = positive_secs)]
+    stream_idle_timeout_secs: Option<Duration>,
     /// HTTP/2 keepalive: ping idle connections this often, in seconds; a ping unanswered for 20 s drops the
     /// connection [default: 30].
-    #[arg(long, env = "TEACHER_KEEPALIVE_SECS", value_name = "SECS")]
-    keepalive_secs: Option<f64>,
+    #[arg(long, env = "TEACHER_KEEPALIVE_SECS", value_name = "SECS", value_parser = positive_secs)]
+    keepalive_secs: Option<Duration>,
     /// Start a new ledger in an existing empty (0-byte) --ledger file (refused otherwise, since a ledger that lost
     /// its contents would give every student a fresh budget).
     #[arg(long)]
@@ -137,11 +138,11 @@ struct ServeArgs {
     #[arg(long)]
     budget_change: bool,
     /// Per-request timeout in seconds [default: 30].
-    #[arg(long, env = "TEACHER_REQUEST_TIMEOUT_SECS", value_name = "SECS")]
-    request_timeout_secs: Option<f64>,
+    #[arg(long, env = "TEACHER_REQUEST_TIMEOUT_SECS", value_name = "SECS", value_parser = positive_secs)]
+    request_timeout_secs: Option<Duration>,
     /// On SIGINT/SIGTERM, how long in-flight requests may take before connections are dropped [default: 10].
-    #[arg(long, env = "TEACHER_SHUTDOWN_GRACE_SECS", value_name = "SECS")]
-    shutdown_grace_secs: Option<f64>,
+    #[arg(long, env = "TEACHER_SHUTDOWN_GRACE_SECS", value_name = "SECS", value_parser = positive_secs)]
+    shutdown_grace_secs: Option<Duration>,
     /// Threads of the async runtime serving gRPC; 1 runs a single-threaded runtime (the ledger writer always has
     /// its own thread). One thread serves well over 10,000 queries/s; raise it for many busy connections on a
     /// machine with cores to spare [default: 1].
@@ -223,8 +224,8 @@ struct BenchArgs {
     #[arg(long, value_delimiter = ',', default_value = "1,8,64")]
     clients: Vec<usize>,
     /// Seconds per throughput run.
-    #[arg(long, default_value_t = 3.0)]
-    seconds: f64,
+    #[arg(long, default_value = "3", value_parser = positive_secs)]
+    seconds: Duration,
     /// Connections shared by a run's clients [default: one per client].
     #[arg(long)]
     connections: Option<usize>,
@@ -237,7 +238,18 @@ struct BenchArgs {
 }
 
 fn main() {
-    let cli = Cli::parse();
+    let argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
+    let serve_cmd = Cli::command().find_subcommand("serve").cloned().expect("serve is a subcommand");
+    let cli = match argv.get(1).is_some_and(|a| a == "serve") {
+        true => match policy_advice::settings::expand(argv, 2, &serve_cmd, Some("TEACHER_CONFIG")) {
+            Ok(argv) => Cli::parse_from(argv),
+            Err(e) => {
+                eprintln!("error: {e}");
+                std::process::exit(1);
+            }
+        },
+        false => Cli::parse_from(argv),
+    };
     let result = match cli.command {
         Command::Serve(args) => serve(*args),
         Command::Ask(args) => runtime().and_then(|rt| rt.block_on(ask(args))),
@@ -259,133 +271,6 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
 // ---------------------------------------------------------------------------------------------
 // serve
 
-/// The settings a config file may hold, all optional.
-#[derive(Default)]
-struct FileSettings {
-    domain: Option<String>,
-    policy: Option<PolicyKind>,
-    listen: Option<SocketAddr>,
-    ledger: Option<PathBuf>,
-    budget: Option<BudgetSpec>,
-    tokens: Option<PathBuf>,
-    tls_cert: Option<PathBuf>,
-    tls_key: Option<PathBuf>,
-    client_ca: Option<PathBuf>,
-    metrics: Option<SocketAddr>,
-    max_message_bytes: Option<usize>,
-    max_batch: Option<usize>,
-    concurrency: Option<usize>,
-    max_streams_per_connection: Option<u32>,
-    request_timeout_secs: Option<f64>,
-    shutdown_grace_secs: Option<f64>,
-    stream_idle_timeout_secs: Option<f64>,
-    keepalive_secs: Option<f64>,
-    worker_threads: Option<usize>,
-    log: Option<String>,
-}
-
-const FILE_KEYS: [&str; 20] = [
-    "domain",
-    "policy",
-    "listen",
-    "ledger",
-    "budget",
-    "tokens",
-    "tls_cert",
-    "tls_key",
-    "client_ca",
-    "metrics",
-    "max_message_bytes",
-    "max_batch",
-    "concurrency",
-    "max_streams_per_connection",
-    "request_timeout_secs",
-    "shutdown_grace_secs",
-    "stream_idle_timeout_secs",
-    "keepalive_secs",
-    "worker_threads",
-    "log",
-];
-
-/// Read a config file; every error names the file and the field.
-fn read_config(path: &Path) -> Result<FileSettings> {
-    let file = path.display().to_string();
-    let text = std::fs::read_to_string(path).with_context(|| format!("config file {file}"))?;
-    let table: toml::Table = text.parse().map_err(|e: toml::de::Error| anyhow!("config file {file}: {e}"))?;
-    let mut s = FileSettings::default();
-    for (key, value) in &table {
-        let field = |msg: String| anyhow!("config file {file}: field `{key}`: {msg}");
-        let string =
-            || value.as_str().map(str::to_string).ok_or_else(|| field(format!("expected a string, got {value}")));
-        let parsed = |what: &str| -> Result<String> {
-            string().map_err(|_| field(format!("expected {what} as a string, got {value}")))
-        };
-        let count = || -> Result<u64> {
-            value
-                .as_integer()
-                .and_then(|n| u64::try_from(n).ok())
-                .ok_or_else(|| field(format!("expected a non-negative integer, got {value}")))
-        };
-        let secs = || -> Result<f64> {
-            let v = value.as_float().or_else(|| value.as_integer().map(|n| n as f64));
-            v.filter(|v| v.is_finite() && *v > 0.0)
-                .ok_or_else(|| field(format!("expected a positive number of seconds, got {value}")))
-        };
-        let addr = || -> Result<SocketAddr> {
-            let v = parsed("an address such as \"127.0.0.1:50051\"")?;
-            v.parse().map_err(|e| field(format!("{v:?}: {e}")))
-        };
-        match key.as_str() {
-            "domain" => s.domain = Some(string()?),
-            "policy" => {
-                let v = string()?;
-                s.policy = Some(v.parse().map_err(|e| field(format!("{e}")))?);
-            }
-            "listen" => s.listen = Some(addr()?),
-            "metrics" => s.metrics = Some(addr()?),
-            "ledger" => s.ledger = Some(PathBuf::from(string()?)),
-            "tokens" => s.tokens = Some(PathBuf::from(string()?)),
-            "tls_cert" => s.tls_cert = Some(PathBuf::from(string()?)),
-            "tls_key" => s.tls_key = Some(PathBuf::from(string()?)),
-            "client_ca" => s.client_ca = Some(PathBuf::from(string()?)),
-            "budget" => {
-                s.budget = Some(match value {
-                    toml::Value::Integer(_) => BudgetSpec::Fixed(count()?),
-                    toml::Value::String(v) => v.parse().map_err(field)?,
-                    other => return Err(field(format!("expected \"states\" or a non-negative integer, got {other}"))),
-                })
-            }
-            "max_message_bytes" => s.max_message_bytes = Some(count()? as usize),
-            "max_batch" => s.max_batch = Some(count()? as usize),
-            "concurrency" => s.concurrency = Some(count()? as usize),
-            "max_streams_per_connection" => {
-                s.max_streams_per_connection = Some(u32::try_from(count()?).map_err(|_| field("too large".into()))?)
-            }
-            "request_timeout_secs" => s.request_timeout_secs = Some(secs()?),
-            "shutdown_grace_secs" => s.shutdown_grace_secs = Some(secs()?),
-            "stream_idle_timeout_secs" => s.stream_idle_timeout_secs = Some(secs()?),
-            "keepalive_secs" => s.keepalive_secs = Some(secs()?),
-            "worker_threads" => s.worker_threads = Some(count()? as usize),
-            "log" => s.log = Some(string()?),
-            other => bail!("config file {file}: unknown field `{other}` (known fields: {})", FILE_KEYS.join(", ")),
-        }
-    }
-    Ok(s)
-}
-
-fn positive_secs(v: f64, what: &str) -> Result<Duration> {
-    if v.is_finite() && v > 0.0 {
-        Ok(Duration::from_secs_f64(v))
-    } else {
-        bail!("{what}: expected a positive number of seconds, got {v}")
-    }
-}
-
-/// A duration setting: the flag, else the file's value, else `default`.
-fn secs(flag: Option<f64>, file: Option<f64>, what: &str, default: Duration) -> Result<Duration> {
-    flag.or(file).map_or(Ok(default), |v| positive_secs(v, what))
-}
-
 /// The merged settings of `teacher serve`.
 struct Settings {
     config: TeacherConfig,
@@ -396,10 +281,6 @@ struct Settings {
 }
 
 fn settings(args: ServeArgs) -> Result<Settings> {
-    let file = match &args.config {
-        Some(path) => read_config(path)?,
-        None => FileSettings::default(),
-    };
     let from = |what: &str| match &args.config {
         Some(p) => format!(
             "--{what} (or TEACHER_{} or `{}` in {})",
@@ -409,16 +290,15 @@ fn settings(args: ServeArgs) -> Result<Settings> {
         ),
         None => format!("--{what} (or TEACHER_{})", what.to_uppercase().replace('-', "_")),
     };
-    let domain = args.domain.or(file.domain).ok_or_else(|| anyhow!("no domain: give {}", from("domain")))?;
-    let ledger = args.ledger.or(file.ledger).ok_or_else(|| anyhow!("no ledger: give {}", from("ledger")))?;
-    let policy = args.policy.or(file.policy).unwrap_or(PolicyKind::Optimal);
+    let domain = args.domain.ok_or_else(|| anyhow!("no domain: give {}", from("domain")))?;
+    let ledger = args.ledger.ok_or_else(|| anyhow!("no ledger: give {}", from("ledger")))?;
+    let policy = args.policy.unwrap_or(PolicyKind::Optimal);
     let mut config = TeacherConfig::new(domain, policy, ledger);
-    config.budget = args.budget.or(file.budget).unwrap_or_default();
-    if let Some(path) = args.tokens.or(file.tokens) {
+    config.budget = args.budget.unwrap_or_default();
+    if let Some(path) = args.tokens {
         config.tokens = Some(TokenMap::load(&path).map_err(|e| anyhow!("tokens file {e}"))?);
     }
-    let (cert, key, ca) =
-        (args.tls_cert.or(file.tls_cert), args.tls_key.or(file.tls_key), args.client_ca.or(file.client_ca));
+    let (cert, key, ca) = (args.tls_cert, args.tls_key, args.client_ca);
     config.tls = match (cert, key) {
         (Some(cert), Some(key)) => Some(TlsPem::load(&cert, &key, ca.as_deref())?),
         (None, None) if ca.is_some() => bail!("--client-ca needs --tls-cert and --tls-key: mutual TLS is TLS first"),
@@ -428,40 +308,27 @@ fn settings(args: ServeArgs) -> Result<Settings> {
     };
     let d = Limits::default();
     config.limits = Limits {
-        max_message_bytes: args.max_message_bytes.or(file.max_message_bytes).unwrap_or(d.max_message_bytes),
-        max_batch: args.max_batch.or(file.max_batch).unwrap_or(d.max_batch),
-        concurrency: args.concurrency.or(file.concurrency).unwrap_or(d.concurrency),
-        max_streams_per_connection: args
-            .max_streams_per_connection
-            .or(file.max_streams_per_connection)
-            .unwrap_or(d.max_streams_per_connection),
-        request_timeout: secs(
-            args.request_timeout_secs,
-            file.request_timeout_secs,
-            "request timeout",
-            d.request_timeout,
-        )?,
-        shutdown_grace: secs(args.shutdown_grace_secs, file.shutdown_grace_secs, "shutdown grace", d.shutdown_grace)?,
-        stream_idle_timeout: secs(
-            args.stream_idle_timeout_secs,
-            file.stream_idle_timeout_secs,
-            "stream idle timeout",
-            d.stream_idle_timeout,
-        )?,
-        keepalive_interval: secs(args.keepalive_secs, file.keepalive_secs, "keepalive", d.keepalive_interval)?,
+        max_message_bytes: args.max_message_bytes.unwrap_or(d.max_message_bytes),
+        max_batch: args.max_batch.unwrap_or(d.max_batch),
+        concurrency: args.concurrency.unwrap_or(d.concurrency),
+        max_streams_per_connection: args.max_streams_per_connection.unwrap_or(d.max_streams_per_connection),
+        request_timeout: args.request_timeout_secs.unwrap_or(d.request_timeout),
+        shutdown_grace: args.shutdown_grace_secs.unwrap_or(d.shutdown_grace),
+        stream_idle_timeout: args.stream_idle_timeout_secs.unwrap_or(d.stream_idle_timeout),
+        keepalive_interval: args.keepalive_secs.unwrap_or(d.keepalive_interval),
         keepalive_timeout: d.keepalive_timeout,
     };
     config.ledger_options.init = args.init;
     config.ledger_options.budget_change = args.budget_change;
     Ok(Settings {
         config,
-        listen: args.listen.or(file.listen).unwrap_or_else(|| SocketAddr::from(([127, 0, 0, 1], 50051))),
-        metrics: args.metrics.or(file.metrics),
-        worker_threads: match args.worker_threads.or(file.worker_threads).unwrap_or(1) {
+        listen: args.listen.unwrap_or_else(|| SocketAddr::from(([127, 0, 0, 1], 50051))),
+        metrics: args.metrics,
+        worker_threads: match args.worker_threads.unwrap_or(1) {
             0 => bail!("worker threads: at least 1"),
             n => n,
         },
-        log: args.log.or(file.log).unwrap_or_else(|| "info".into()),
+        log: args.log.unwrap_or_else(|| "info".into()),
     })
 }
 
@@ -653,7 +520,7 @@ async fn budget(args: BudgetArgs) -> Result<()> {
 
 async fn health(args: HealthArgs) -> Result<()> {
     use tonic_health::pb::{health_check_response::ServingStatus, health_client::HealthClient, HealthCheckRequest};
-    let timeout = positive_secs(args.timeout_secs, "--timeout-secs")?;
+    let timeout = args.timeout_secs;
     let check = async {
         let r = HealthClient::new(channel(&args.conn).await?)
             .check(HealthCheckRequest { service: args.service.clone() })
@@ -715,7 +582,7 @@ fn bench_command(args: BenchArgs) -> Result<()> {
     opts.uncharged_samples = args.uncharged_samples;
     opts.charged_samples = args.charged_samples;
     opts.clients = args.clients.clone();
-    opts.duration = positive_secs(args.seconds, "--seconds")?;
+    opts.duration = args.seconds;
     opts.connections = args.connections;
     opts.stream_window = args.stream_window;
     let load_before = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();

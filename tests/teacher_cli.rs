@@ -52,7 +52,7 @@ fn bad_settings_are_refused_with_the_file_and_field_named() {
         ("budget = true\n", "field `budget`"),
         ("budget = \"lots\"\n", "field `budget`"),
         ("bugdet = 3\n", "unknown field `bugdet`"),
-        ("policy = \"bogus\"\n", "field `policy`: unknown policy"),
+        ("policy = \"bogus\"\n", "field `policy`: \"bogus\": unknown policy"),
         ("listen = \"nowhere\"\n", "field `listen`"),
         ("max_batch = -1\n", "field `max_batch`"),
         ("domain = \n", "config file"),

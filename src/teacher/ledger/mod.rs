@@ -65,8 +65,8 @@ use std::sync::{Arc, Mutex, RwLock};
 use std::time::Duration;
 use tokio::sync::{mpsc, oneshot};
 
-const CHARGES: TableDefinition<u64, (&str, u64, u32)> = TableDefinition::new("charges");
-const META: TableDefinition<&str, &str> = TableDefinition::new("meta");
+const CHARGES: TableDefinition<'static, u64, (&'static str, u64, u32)> = TableDefinition::new("charges");
+const META: TableDefinition<'static, &'static str, &'static str> = TableDefinition::new("meta");
 
 /// Errors of the ledger.
 #[derive(Debug, thiserror::Error)]
