@@ -4,7 +4,7 @@
 //! * one sweep of the truncated operator (sort-and-shift inner maximisation) on random sparse
 //!   MDPs of 500, 2,000 and 8,000 states (4 actions, 5 successors per pair, 200 visits of every
 //!   pair, the confidence scale chosen so every size has the same radius 0.4), with its
-//!   O(S log S) part (ranking the states) and the O(nnz) preparation of the confidence set.
+//!   O(S) part (finding the best and worst states) and the O(nnz) preparation of the confidence set.
 //!
 //! `cargo bench --bench regal`; the figures are in docs/learning.md.
 
@@ -12,7 +12,7 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use policy_advice::baselines::regal::RegalRun;
 use policy_advice::baselines::{Horizon, Run};
 use policy_advice::domains;
-use policy_advice::regal::inner::rank_states;
+use policy_advice::regal::inner::extreme_states;
 use policy_advice::regal::{l1_radius, Counts, Planner, RegalConfig};
 use std::hint::black_box;
 use std::sync::Arc;
@@ -61,13 +61,12 @@ fn sweep(c: &mut Criterion) {
         let config = RegalConfig { confidence_scale: 0.4 / unit, ..RegalConfig::default() };
         let mut planner = Planner::new();
         planner.plan(&m, &counts, &config);
-        let radius = planner.confidence_set(0).1;
+        let radius = planner.confidence_set(&counts, 0).1;
         eprintln!("random-mdp S={states}: nnz {}, pairs {}, radius of pair 0 = {radius:.3}", counts.nnz(), m.n_pairs());
         group.bench_function(BenchmarkId::new("sweep", states), |b| b.iter(|| black_box(planner.sweep(&m, 0.9))));
         let u: Vec<f64> = planner.values().to_vec();
-        let (mut order, mut rank) = (Vec::new(), Vec::new());
-        group.bench_function(BenchmarkId::new("rank-states", states), |b| {
-            b.iter(|| black_box(rank_states(black_box(&u), &mut order, &mut rank)))
+        group.bench_function(BenchmarkId::new("extreme-states", states), |b| {
+            b.iter(|| black_box(extreme_states(black_box(&u))))
         });
         group.bench_function(BenchmarkId::new("prepare", states), |b| {
             b.iter(|| planner.prepare(&m, black_box(&counts), &config))

@@ -523,7 +523,8 @@ fn try_main() -> Result<()> {
             let sol = solve(&m, &solver.options())?;
             let mut v = serde_json::json!({
                 "name": m.name(), "fingerprint": m.fingerprint(), "states": m.n_states(),
-                "gain": sol.gain, "span": sol.span, "sweeps": sol.sweeps, "policy": sol.policy,
+                "gain": sol.gain, "span": sol.span, "sweeps": sol.sweeps, "evaluation_sweeps": sol.evaluation_sweeps,
+                "sweep_equivalents": sol.sweep_equivalents(&m), "policy": sol.policy,
             });
             if !times.is_empty() {
                 times.sort_by(f64::total_cmp);

@@ -276,11 +276,13 @@ impl MdpBuilder {
             prob,
             trans_reward,
             has_transition_rewards,
+            reward_bounds: (0.0, 0.0),
             labels,
             action_names,
             fingerprint: String::new(),
         };
         mdp.fingerprint = fingerprint::compute(&mdp);
+        mdp.reward_bounds = mdp.scan_reward_bounds();
         Ok(mdp)
     }
 }

@@ -116,6 +116,9 @@ pub struct Mdp {
     pub(crate) trans_reward: Vec<f64>,
     /// Whether any transition carries a reward that differs from its pair's expected reward.
     pub(crate) has_transition_rewards: bool,
+    /// Smallest and largest reward over pairs and transitions (see [`Mdp::reward_bounds`]),
+    /// computed once by the builder.
+    pub(crate) reward_bounds: (f64, f64),
     pub(crate) labels: Vec<String>,
     pub(crate) action_names: Vec<String>,
     pub(crate) fingerprint: String,
@@ -242,6 +245,20 @@ impl Mdp {
     pub fn reward_range(&self) -> (f64, f64) {
         let lo = self.pair_reward.iter().copied().fold(f64::INFINITY, f64::min);
         let hi = self.pair_reward.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        (lo, hi)
+    }
+    /// Smallest and largest reward over expected and per-transition rewards (O(1): the builder
+    /// computes it once per task).
+    pub fn reward_bounds(&self) -> (f64, f64) {
+        self.reward_bounds
+    }
+    /// The scan behind [`Mdp::reward_bounds`], O(nnz).
+    pub(crate) fn scan_reward_bounds(&self) -> (f64, f64) {
+        let (mut lo, mut hi) = self.reward_range();
+        for &r in &self.trans_reward {
+            lo = lo.min(r);
+            hi = hi.max(r);
+        }
         (lo, hi)
     }
     /// Sample one step of pair `p`: the next state and the reward paid on the transition.

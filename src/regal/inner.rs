@@ -4,8 +4,8 @@
 //! `beta` and values `u`, UCRL2's procedure (Jaksch, Ortner & Auer 2010, Figure 2) finds
 //! `max { p . u : ||p - P_hat||_1 <= beta }`: put up to `beta/2` extra mass on the best state
 //! overall, and take the same mass from the worst states first. Only the support's entries lose
-//! mass, so with the states ranked once per sweep the cost per pair is O(support) plus ordering
-//! the support, never O(|S|). The pessimistic counterpart (used where the span truncation binds)
+//! mass, so with the best and worst states found once per sweep the cost per pair is O(support)
+//! plus ordering the support, never O(|S|). The pessimistic counterpart (used where the span truncation binds)
 //! moves mass to the worst state and takes it from the best states first.
 //!
 //! Conventions: a pair never tried (empty support) may have any distribution, so all mass goes to
@@ -15,8 +15,10 @@
 //! next-worst entries while mass remains to move) and [`extreme_distribution`] (a separate,
 //! sorting implementation that returns the distribution) are checked against each other.
 //!
-//! The hot-path functions take a precomputed `rank` (position of each state when all states are
-//! sorted by increasing `u`, ties by state id) and a scratch buffer, and allocate nothing.
+//! States are ordered by increasing `u`, ties by state id ([`order_key`]); the hot path compares
+//! the keys of the support's states directly, so nothing ranks all the states: a sweep needs only
+//! the best and the worst state ([`extreme_states`], O(|S|)). The hot-path functions take a
+//! scratch buffer and allocate nothing.
 
 /// Supports up to this size use repeated selection in the hot path; larger ones are sorted.
 const SELECTION_LIMIT: usize = 32;
@@ -30,12 +32,22 @@ pub enum Direction {
     Pessimistic,
 }
 
+/// Position key of state `s`: keys order the states by increasing `u` (IEEE total order), ties by
+/// state id; distinct states have distinct keys.
+#[inline(always)]
+pub fn order_key(u: &[f64], s: u32) -> u128 {
+    let bits = u[s as usize].to_bits();
+    // The total order of f64 as an unsigned integer: flip all bits of negatives, the sign of the rest.
+    let ordered = if bits >> 63 == 1 { !bits } else { bits | (1 << 63) };
+    ((ordered as u128) << 32) | s as u128
+}
+
 /// Removal key of a state: the state with the smallest key loses mass first.
 #[inline(always)]
-fn key(rank: &[u32], s: u32, dir: Direction) -> u32 {
+fn key(u: &[f64], s: u32, dir: Direction) -> u128 {
     match dir {
-        Direction::Optimistic => rank[s as usize],
-        Direction::Pessimistic => u32::MAX - rank[s as usize],
+        Direction::Optimistic => order_key(u, s),
+        Direction::Pessimistic => !order_key(u, s),
     }
 }
 
@@ -48,7 +60,7 @@ fn shift<F: FnMut(usize, f64)>(
     prob: &[f64],
     radius: f64,
     target: usize,
-    rank: &[u32],
+    u: &[f64],
     dir: Direction,
     scratch: &mut Vec<u32>,
     mut take: F,
@@ -70,7 +82,7 @@ fn shift<F: FnMut(usize, f64)>(
     // Fast path: the single worst entry usually covers the whole excess.
     let mut first = usize::MAX;
     for (i, &s) in next.iter().enumerate() {
-        if s as usize != target && (first == usize::MAX || key(rank, s, dir) < key(rank, next[first], dir)) {
+        if s as usize != target && (first == usize::MAX || key(u, s, dir) < key(u, next[first], dir)) {
             first = i;
         }
     }
@@ -83,7 +95,7 @@ fn shift<F: FnMut(usize, f64)>(
     }
     scratch.clear();
     scratch.extend((0..next.len() as u32).filter(|&i| next[i as usize] as usize != target));
-    scratch.sort_unstable_by_key(|&i| key(rank, next[i as usize], dir));
+    scratch.sort_unstable_by_key(|&i| key(u, next[i as usize], dir));
     let mut excess = add;
     for &i in scratch.iter() {
         let i = i as usize;
@@ -101,37 +113,50 @@ fn shift<F: FnMut(usize, f64)>(
 
 /// `max` (or `min`, by `dir`) of `p . u` over the L1 ball of `radius` around the sparse
 /// distribution (`next`, `prob`). `target` is the best state overall (the worst for
-/// [`Direction::Pessimistic`]); `rank` orders all states by `u`. Allocation-free.
-#[inline]
-#[allow(clippy::too_many_arguments)]
+/// [`Direction::Pessimistic`], see [`extreme_states`]). Allocation-free.
+#[inline(always)]
 pub fn extreme_value(
     next: &[u32],
     prob: &[f64],
     radius: f64,
     u: &[f64],
-    rank: &[u32],
     target: usize,
     dir: Direction,
     scratch: &mut Vec<u32>,
 ) -> f64 {
+    // Inlined at every call: the whole simplex (or an untried pair) needs no look at the support.
     if next.is_empty() || radius >= 2.0 {
         return u[target];
     }
+    ball_value(next, prob, radius, u, target, dir, scratch)
+}
+
+/// [`extreme_value`] when the ball is smaller than the simplex and the support is not empty.
+#[inline(never)]
+fn ball_value(
+    next: &[u32],
+    prob: &[f64],
+    radius: f64,
+    u: &[f64],
+    target: usize,
+    dir: Direction,
+    scratch: &mut Vec<u32>,
+) -> f64 {
     if next.len() > SELECTION_LIMIT {
         let mut value: f64 = next.iter().zip(prob).map(|(&s, &q)| q * u[s as usize]).sum();
-        let add = shift(next, prob, radius, target, rank, dir, scratch, |i, t| value -= t * u[next[i] as usize]);
+        let add = shift(next, prob, radius, target, u, dir, scratch, |i, t| value -= t * u[next[i] as usize]);
         return value + add * u[target];
     }
     // One fused pass: the expectation under P_hat, the target's mass and the first entry to lose mass.
     let (mut dot, mut p_target) = (0.0, 0.0);
-    let (mut first, mut first_key) = (usize::MAX, u32::MAX);
+    let (mut first, mut first_key) = (usize::MAX, u128::MAX);
     for (i, (&s, &q)) in next.iter().zip(prob).enumerate() {
         dot += q * u[s as usize];
         if s as usize == target {
             p_target += q;
             continue;
         }
-        let k = key(rank, s, dir);
+        let k = key(u, s, dir);
         if k < first_key {
             first_key = k;
             first = i;
@@ -146,14 +171,14 @@ pub fn extreme_value(
         return value - add * u[next[first] as usize];
     }
     // The first entry is emptied; continue with the next ones in key order (keys are distinct:
-    // ranks are a permutation and the support's states are distinct).
+    // they include the state id, and the support's states are distinct).
     value -= prob[first] * u[next[first] as usize];
     let mut excess = add - prob[first];
     let mut last = first_key;
     while excess > 0.0 {
-        let (mut best, mut best_key) = (usize::MAX, u32::MAX);
+        let (mut best, mut best_key) = (usize::MAX, u128::MAX);
         for (i, &s) in next.iter().enumerate() {
-            let k = key(rank, s, dir);
+            let k = key(u, s, dir);
             if s as usize != target && k > last && k < best_key {
                 best_key = k;
                 best = i;
@@ -170,25 +195,30 @@ pub fn extreme_value(
     value
 }
 
-/// Ranks of all states by increasing `u` (ties by state id): `rank[s]` is the position of `s`.
-/// Returns the lowest-ranked (worst) and highest-ranked (best) states. `order` is a buffer.
-pub fn rank_states(u: &[f64], order: &mut Vec<u32>, rank: &mut Vec<u32>) -> (usize, usize) {
-    let n = u.len();
-    order.clear();
-    order.extend(0..n as u32);
-    order.sort_unstable_by(|&a, &b| u[a as usize].total_cmp(&u[b as usize]).then(a.cmp(&b)));
-    rank.resize(n, 0);
-    for (i, &s) in order.iter().enumerate() {
-        rank[s as usize] = i as u32;
+/// The states with the smallest (worst) and largest (best) [`order_key`]: the lowest `u` (ties:
+/// lowest id) and the highest `u` (ties: highest id). O(|S|); `u` must not be empty.
+pub fn extreme_states(u: &[f64]) -> (usize, usize) {
+    assert!(!u.is_empty(), "a task has at least one state");
+    let (mut worst, mut best) = (0usize, 0usize);
+    let (mut worst_u, mut best_u) = (u[0], u[0]);
+    for (s, &x) in u.iter().enumerate().skip(1) {
+        // Strict for the worst (the lowest id wins ties), non-strict for the best (the highest).
+        if x.total_cmp(&worst_u).is_lt() {
+            worst = s;
+            worst_u = x;
+        }
+        if x.total_cmp(&best_u).is_ge() {
+            best = s;
+            best_u = x;
+        }
     }
-    (order[0] as usize, order[n - 1] as usize)
+    (worst, best)
 }
 
 /// The optimising distribution itself, as sparse `(state, probability)` pairs sorted by state
 /// (for checks and reports; allocates). `support` is `P_hat`'s support.
 pub fn extreme_distribution(support: &[(usize, f64)], radius: f64, u: &[f64], dir: Direction) -> Vec<(usize, f64)> {
-    let (mut order, mut rank) = (Vec::new(), Vec::new());
-    let (worst, best) = rank_states(u, &mut order, &mut rank);
+    let (worst, best) = extreme_states(u);
     let target = match dir {
         Direction::Optimistic => best,
         Direction::Pessimistic => worst,
@@ -200,7 +230,7 @@ pub fn extreme_distribution(support: &[(usize, f64)], radius: f64, u: &[f64], di
     } else {
         let mut taken = vec![0.0; next.len()];
         let mut scratch = Vec::new();
-        let add = shift(&next, &prob, radius, target, &rank, dir, &mut scratch, |i, t| taken[i] += t);
+        let add = shift(&next, &prob, radius, target, u, dir, &mut scratch, |i, t| taken[i] += t);
         for (q, t) in prob.iter_mut().zip(&taken) {
             *q -= t;
         }
@@ -300,11 +330,11 @@ mod tests {
         });
         let next: Vec<u32> = support.iter().map(|e| e.0 as u32).collect();
         let prob: Vec<f64> = support.iter().map(|e| e.1).collect();
-        let (mut order, mut rank, mut scratch) = (Vec::new(), Vec::new(), Vec::new());
-        let (worst, best) = rank_states(u, &mut order, &mut rank);
+        let mut scratch = Vec::new();
+        let (worst, best) = extreme_states(u);
         for (dir, target, sign) in [(Direction::Optimistic, best, 1.0), (Direction::Pessimistic, worst, -1.0)] {
             let d = extreme_distribution(&support, radius, u, dir);
-            let v = extreme_value(&next, &prob, radius, u, &rank, target, dir, &mut scratch);
+            let v = extreme_value(&next, &prob, radius, u, target, dir, &mut scratch);
             prop_assert!((v - value_of(&d, u)).abs() < 1e-9, "{v} vs {}", value_of(&d, u));
             let mass: f64 = d.iter().map(|e| e.1).sum();
             prop_assert!((mass - 1.0).abs() < 1e-9);
@@ -349,6 +379,18 @@ mod tests {
             mix in 0.0f64..1.0,
         ) {
             check(&u, &raw, radius, mix)?;
+        }
+
+        /// Keys order states as sorting by `u` (IEEE total order) then id does, and the extreme
+        /// states are that order's ends; ties and signed zeros included.
+        #[test]
+        fn keys_follow_values_then_ids(u in prop::collection::vec(prop::sample::select(vec![-2.5f64, -0.0, 0.0, 1.0, 3.5, -1e300, 7e-310]), 1..40)) {
+            let mut by_value: Vec<u32> = (0..u.len() as u32).collect();
+            by_value.sort_by(|&a, &b| u[a as usize].total_cmp(&u[b as usize]).then(a.cmp(&b)));
+            let mut by_key: Vec<u32> = (0..u.len() as u32).collect();
+            by_key.sort_by_key(|&s| order_key(&u, s));
+            prop_assert_eq!(&by_key, &by_value);
+            prop_assert_eq!(extreme_states(&u), (by_value[0] as usize, by_value[u.len() - 1] as usize));
         }
 
         /// The same with supports larger than the selection limit (the sorting path).

@@ -1,7 +1,7 @@
 //! REGAL.C's planning step made tractable: span-constrained extended value iteration (SCAL's
 //! ScOpt, Fruit, Pirotta, Lazaric & Ortner, ICML 2018), see the module docs of [`crate::regal`].
 
-use super::inner::{extreme_value, rank_states, Direction};
+use super::inner::{extreme_states, extreme_value, Direction};
 use super::{Counts, Optimism, RegalConfig, RewardModel, StochasticPolicy};
 use crate::mdp::Mdp;
 use serde::{Deserialize, Serialize};
@@ -76,8 +76,6 @@ struct Scratch {
     /// One state's optimistic pair values and tied pairs (policy extraction).
     values: Vec<f64>,
     tied: Vec<usize>,
-    order: Vec<u32>,
-    rank: Vec<u32>,
     sort: Vec<u32>,
     /// Internal span bound H / (r_max - r_min) / tau.
     span_bound: f64,
@@ -102,16 +100,9 @@ impl PartialEq for Planner {
 }
 
 /// Smallest and largest reward of a task, over expected and per-transition rewards: the range
-/// that the planner rescales to [0, 1].
+/// that the planner rescales to [0, 1]. O(1): the task computes it once ([`Mdp::reward_bounds`]).
 pub fn reward_bounds(mdp: &Mdp) -> (f64, f64) {
-    let (mut lo, mut hi) = mdp.reward_range();
-    for p in 0..mdp.n_pairs() {
-        for t in mdp.transitions(p) {
-            lo = lo.min(t.reward);
-            hi = hi.max(t.reward);
-        }
-    }
-    (lo, hi)
+    mdp.reward_bounds()
 }
 
 /// Width of the reward range, 1 for a task whose rewards are all equal.
@@ -123,17 +114,27 @@ pub(crate) fn reward_width(mdp: &Mdp) -> (f64, f64) {
 
 /// The paper's L1 radius sqrt(12 |S| log(2 |A| t / delta) / max(N, 1)), times `scale`.
 pub fn l1_radius(n_states: usize, n_actions: usize, t: u64, delta: f64, n: u64, scale: f64) -> f64 {
+    scale * (l1_numerator(n_states, n_actions, t, delta) / n.max(1) as f64).sqrt()
+}
+
+/// The count-free part of [`l1_radius`], 12 |S| log(2 |A| t / delta): one logarithm per call.
+fn l1_numerator(n_states: usize, n_actions: usize, t: u64, delta: f64) -> f64 {
     let t = t.max(1) as f64;
     let log = (2.0 * n_actions as f64 * t / delta).ln().max(0.0);
-    scale * (12.0 * n_states as f64 * log / n.max(1) as f64).sqrt()
+    12.0 * n_states as f64 * log
 }
 
 /// UCRL2's reward radius sqrt(7 log(2 |S| |A| t / delta) / (2 max(N, 1))), times `scale`
 /// (rewards in [0, 1]); used when rewards are estimated.
 pub fn reward_radius(n_states: usize, n_actions: usize, t: u64, delta: f64, n: u64, scale: f64) -> f64 {
+    scale * (reward_numerator(n_states, n_actions, t, delta) / (2.0 * n.max(1) as f64)).sqrt()
+}
+
+/// The count-free part of [`reward_radius`], 7 log(2 |S| |A| t / delta).
+fn reward_numerator(n_states: usize, n_actions: usize, t: u64, delta: f64) -> f64 {
     let t = t.max(1) as f64;
     let log = (2.0 * (n_states * n_actions) as f64 * t / delta).ln().max(0.0);
-    scale * (7.0 * log / (2.0 * n.max(1) as f64)).sqrt()
+    7.0 * log
 }
 
 impl Planner {
@@ -165,29 +166,42 @@ impl Planner {
     pub fn prepare(&mut self, mdp: &Mdp, counts: &Counts, config: &RegalConfig) {
         let sc = &mut self.scratch;
         let (n_s, n_a, t) = (mdp.n_states(), mdp.n_actions(), counts.total());
-        // One pass over the pairs, no more than the pass over the counts below.
+        // O(1): the task keeps its reward range.
         sc.bounds = reward_width(mdp);
         let (lo, width) = sc.bounds;
+        // The logarithms depend on the call, not the pair: once per call.
+        let (l1_num, reward_num) =
+            (l1_numerator(n_s, n_a, t, config.delta), reward_numerator(n_s, n_a, t, config.delta));
+        let scale = config.confidence_scale;
         sc.offsets.clear();
         sc.next.clear();
         sc.prob.clear();
         sc.radius.clear();
         sc.reward.clear();
         sc.count.clear();
+        let n_pairs = mdp.n_pairs();
+        sc.offsets.reserve(n_pairs + 1);
+        sc.radius.reserve(n_pairs);
+        sc.reward.reserve(n_pairs);
+        sc.count.reserve(n_pairs);
         sc.offsets.push(0);
-        for p in 0..mdp.n_pairs() {
+        for p in 0..n_pairs {
             let n = counts.n(p);
-            for &(s2, c) in counts.successors(p) {
-                sc.next.push(s2);
-                sc.prob.push(c as f64 / n as f64);
-            }
-            sc.offsets.push(sc.next.len());
             // R-max: an unknown pair may go anywhere and pays the most; a known one is exact.
             let (radius, unknown) = match config.optimism {
-                Optimism::Regal => (l1_radius(n_s, n_a, t, config.delta, n, config.confidence_scale), false),
+                Optimism::Regal => (scale * (l1_num / n.max(1) as f64).sqrt(), false),
                 Optimism::Rmax { m } if n < m => (2.0, true),
                 Optimism::Rmax { .. } => (0.0, false),
             };
+            // A ball of radius >= 2 holds the whole simplex: the sweeps never read its centre, so
+            // it is not copied (see `confidence_set`).
+            if radius < 2.0 {
+                for &(s2, c) in counts.successors(p) {
+                    sc.next.push(s2);
+                    sc.prob.push(c as f64 / n as f64);
+                }
+            }
+            sc.offsets.push(sc.next.len());
             sc.radius.push(radius);
             let r = match config.rewards {
                 _ if unknown => 1.0,
@@ -196,7 +210,7 @@ impl Planner {
                 RewardModel::Estimated => {
                     let mean = (counts.reward_sum(p) / n as f64 - lo) / width;
                     let bonus = match config.optimism {
-                        Optimism::Regal => reward_radius(n_s, n_a, t, config.delta, n, config.confidence_scale),
+                        Optimism::Regal => scale * (reward_num / (2.0 * n.max(1) as f64)).sqrt(),
                         Optimism::Rmax { .. } => 0.0,
                     };
                     (mean + bonus).min(1.0)
@@ -219,10 +233,10 @@ impl Planner {
     }
 
     /// Optimistic value of pair `p` from state `s` under the aperiodicity transform.
-    #[inline]
+    #[inline(always)]
     fn pair_value(sc: &mut Scratch, u: &[f64], tau: f64, s: usize, p: usize, target: usize, dir: Direction) -> f64 {
         let (a, b) = (sc.offsets[p], sc.offsets[p + 1]);
-        let e = extreme_value(&sc.next[a..b], &sc.prob[a..b], sc.radius[p], u, &sc.rank, target, dir, &mut sc.sort);
+        let e = extreme_value(&sc.next[a..b], &sc.prob[a..b], sc.radius[p], u, target, dir, &mut sc.sort);
         let r = match dir {
             Direction::Optimistic => sc.reward[p],
             Direction::Pessimistic => 0.0,
@@ -237,7 +251,7 @@ impl Planner {
         assert!(self.scratch.prepared, "Planner::prepare must be called first");
         let sc = &mut self.scratch;
         let u = &self.u;
-        let (_, best) = rank_states(u, &mut sc.order, &mut sc.rank);
+        let (_, best) = extreme_states(u);
         let mut min_lu = f64::INFINITY;
         for s in 0..mdp.n_states() {
             let mut v = f64::NEG_INFINITY;
@@ -303,7 +317,7 @@ impl Planner {
     fn extract(&mut self, mdp: &Mdp, tau: f64, th: f64) -> (StochasticPolicy, Vec<MixedState>, usize) {
         let sc = &mut self.scratch;
         let u = &self.u;
-        let (worst, best) = rank_states(u, &mut sc.order, &mut sc.rank);
+        let (worst, best) = extreme_states(u);
         let mut choices = Vec::with_capacity(mdp.n_states());
         let (mut mixed, mut infeasible) = (Vec::new(), 0);
         let mut ties = super::Ties::with_states(mdp.n_states());
@@ -363,13 +377,12 @@ impl Planner {
         (StochasticPolicy::with_ties(choices, ties), mixed, infeasible)
     }
 
-    /// The confidence set of pair `p` as prepared by the last call: `P_hat`'s support and the L1
-    /// radius (for checks and reports; allocates).
-    pub fn confidence_set(&self, p: usize) -> (Vec<(usize, f64)>, f64) {
-        let sc = &self.scratch;
-        let (a, b) = (sc.offsets[p], sc.offsets[p + 1]);
-        let support = sc.next[a..b].iter().map(|&s| s as usize).zip(sc.prob[a..b].iter().copied()).collect();
-        (support, sc.radius[p])
+    /// The confidence set of pair `p` as prepared by the last call from `counts`: `P_hat`'s
+    /// support and the L1 radius (for checks and reports; allocates).
+    pub fn confidence_set(&self, counts: &Counts, p: usize) -> (Vec<(usize, f64)>, f64) {
+        let n = counts.n(p);
+        let support = counts.successors(p).iter().map(|&(s, c)| (s as usize, c as f64 / n as f64)).collect();
+        (support, self.scratch.radius[p])
     }
 
     /// The planner's reward of pair `p` as prepared by the last call (rescaled to [0, 1]).

@@ -105,7 +105,7 @@ fn the_mixed_policy_earns_the_optimistic_gain_in_the_augmented_mdp() {
                 (0, c.optimistic, Direction::Optimistic, planner.optimistic_reward(c.optimistic)),
                 (1, c.pessimistic, Direction::Pessimistic, 0.0),
             ] {
-                let (support, radius) = planner.confidence_set(pair);
+                let (support, radius) = planner.confidence_set(&counts, pair);
                 for (s2, q) in extreme_distribution(&support, radius, &u, dir) {
                     b.transition(s, action, s2, q, None).unwrap();
                 }
@@ -316,9 +316,9 @@ fn rmax_known_pairs_are_exact_and_unknown_ones_fully_optimistic() {
     counts.record(stay, 2, 1.0); // once: still unknown
     let mut planner = Planner::new();
     planner.plan(&m, &counts, &config);
-    assert_eq!(planner.confidence_set(step), (vec![(1, 1.0)], 0.0));
+    assert_eq!(planner.confidence_set(&counts, step), (vec![(1, 1.0)], 0.0));
     assert_eq!(planner.optimistic_reward(step), 0.0, "a known pair pays its own reward");
-    assert_eq!(planner.confidence_set(stay).1, 2.0);
+    assert_eq!(planner.confidence_set(&counts, stay).1, 2.0);
     let untried = m.pair_of(1, 0).unwrap();
     for p in [stay, untried] {
         assert_eq!(planner.optimistic_reward(p), 1.0, "an unknown pair pays the largest reward");

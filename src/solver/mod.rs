@@ -76,8 +76,19 @@ pub struct Solution {
     pub q: Vec<f64>,
     /// Greedy action id per state (ties within [`TIE_TOLERANCE`] go to the lowest id).
     pub policy: Vec<usize>,
-    /// Sweeps done.
+    /// Full sweeps done.
     pub sweeps: usize,
+    /// Partial evaluation sweeps of a greedy policy done (each about 1/|A| of a full sweep).
+    pub evaluation_sweeps: usize,
+}
+
+impl Solution {
+    /// The work of the solve in full sweeps: full sweeps plus the partial evaluation sweeps
+    /// weighted by their share of the transitions (nnz of a deterministic policy / nnz).
+    pub fn sweep_equivalents(&self, m: &Mdp) -> f64 {
+        let per_state: f64 = m.n_pairs() as f64 / m.n_states() as f64;
+        self.sweeps as f64 + self.evaluation_sweeps as f64 / per_state
+    }
 }
 
 /// One sweep of u' = max_a [ r + tau P u ] + (1 - tau) u. Returns (min, max) of u' - u, which
@@ -214,7 +225,7 @@ pub fn solve(m: &Mdp, opts: &SolveOptions) -> Result<Solution, SolverError> {
     let mut next = vec![0.0; n];
     let reference = m.start();
     let mut choice = vec![0usize; n];
-    let mut sweeps = 0;
+    let (mut sweeps, mut evaluation_sweeps) = (0, 0);
     let mut evaluation_steps = opts.evaluation_steps;
     let (mut best_span, mut stalled) = (f64::INFINITY, 0);
     // Policy-iteration shortcut: once the greedy policy holds for two sweeps, evaluate it exactly
@@ -261,6 +272,7 @@ pub fn solve(m: &Mdp, opts: &SolveOptions) -> Result<Solution, SolverError> {
         }
         for _ in 0..evaluation_steps {
             policy_sweep(m, opts.tau, &choice, &u, &mut next);
+            evaluation_sweeps += 1;
             normalise(&mut u, &next, reference);
         }
     };
@@ -274,7 +286,7 @@ pub fn solve(m: &Mdp, opts: &SolveOptions) -> Result<Solution, SolverError> {
         )));
     }
     let policy = greedy(m, &q);
-    Ok(Solution { gain, bias, span, q, policy, sweeps })
+    Ok(Solution { gain, bias, span, q, policy, sweeps, evaluation_sweeps })
 }
 
 /// The action with the highest value in each state (ties within [`TIE_TOLERANCE`]: lowest id).
