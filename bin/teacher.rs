@@ -72,7 +72,7 @@ struct HealthArgs {
 /// file, then the default.
 #[derive(Args, Default)]
 struct ServeArgs {
-    /// TOML file with any of the settings below (keys: domain, policy, listen, ledger, budget, tokens, tls_cert,
+    /// TOML file with any of the settings below (keys: domain, policy, listen, ledger, teacher_id, budget, tokens, tls_cert,
     /// tls_key, client_ca, metrics, max_message_bytes, max_batch, concurrency, max_streams_per_connection,
     /// request_timeout_secs, shutdown_grace_secs, stream_idle_timeout_secs, keepalive_secs, worker_threads, log).
     #[arg(long, env = "TEACHER_CONFIG", value_name = "FILE")]
@@ -86,9 +86,15 @@ struct ServeArgs {
     /// Address to listen on; port 0 picks a free port (the bound address is printed) [default: 127.0.0.1:50051].
     #[arg(long, env = "TEACHER_LISTEN", value_name = "ADDR")]
     listen: Option<SocketAddr>,
-    /// The budget ledger (a redb database file, created if missing). Required.
-    #[arg(long, env = "TEACHER_LEDGER", value_name = "PATH")]
+    /// The budget ledger: a redb database file (created if missing), or a PostgreSQL URL
+    /// (postgres://USER:PASSWORD@HOST:PORT/DB) shared by every replica of one logical teacher. Required.
+    #[arg(long, env = "TEACHER_LEDGER", value_name = "PATH|URL")]
     ledger: Option<PathBuf>,
+    /// The logical teacher's id, told by Describe: students count one vote per id and fail over between the
+    /// replicas that share it [default: for a redb file, an id kept in the file; for PostgreSQL, one derived from
+    /// the task and the policy].
+    #[arg(long, env = "TEACHER_TEACHER_ID", value_name = "ID")]
+    teacher_id: Option<String>,
     /// Each student's budget: a number of charged queries, or `states` for |S| [default: states].
     #[arg(long, env = "TEACHER_BUDGET", value_name = "N|states")]
     budget: Option<BudgetSpec>,
@@ -233,6 +239,11 @@ struct BenchArgs {
     /// --worker-threads of the teacher started by the benchmark.
     #[arg(long, default_value_t = 1)]
     server_threads: usize,
+    /// Also benchmark a teacher started on this PostgreSQL ledger (a postgres:// URL, or `local` for a
+    /// temporary server started by the benchmark with PostgreSQL's durable defaults), in the same run, and
+    /// print both teachers' charged throughput side by side. Not with --addr.
+    #[arg(long, value_name = "URL|local")]
+    postgres: Option<String>,
 }
 
 fn main() {
@@ -265,6 +276,7 @@ struct FileSettings {
     policy: Option<PolicyKind>,
     listen: Option<SocketAddr>,
     ledger: Option<PathBuf>,
+    teacher_id: Option<String>,
     budget: Option<BudgetSpec>,
     tokens: Option<PathBuf>,
     tls_cert: Option<PathBuf>,
@@ -283,11 +295,12 @@ struct FileSettings {
     log: Option<String>,
 }
 
-const FILE_KEYS: [&str; 20] = [
+const FILE_KEYS: [&str; 21] = [
     "domain",
     "policy",
     "listen",
     "ledger",
+    "teacher_id",
     "budget",
     "tokens",
     "tls_cert",
@@ -343,6 +356,7 @@ fn read_config(path: &Path) -> Result<FileSettings> {
             "listen" => s.listen = Some(addr()?),
             "metrics" => s.metrics = Some(addr()?),
             "ledger" => s.ledger = Some(PathBuf::from(string()?)),
+            "teacher_id" => s.teacher_id = Some(string()?),
             "tokens" => s.tokens = Some(PathBuf::from(string()?)),
             "tls_cert" => s.tls_cert = Some(PathBuf::from(string()?)),
             "tls_key" => s.tls_key = Some(PathBuf::from(string()?)),
@@ -451,6 +465,10 @@ fn settings(args: ServeArgs) -> Result<Settings> {
         keepalive_timeout: d.keepalive_timeout,
     };
     config.ledger_options.init = args.init;
+    if let Some(id) = args.teacher_id.or(file.teacher_id) {
+        policy_advice::ledger::postgres::check_teacher_id(&id).map_err(|e| anyhow!("--teacher-id: {e}"))?;
+        config.ledger_options.teacher_id = Some(id);
+    }
     config.ledger_options.budget_change = args.budget_change;
     Ok(Settings {
         config,
@@ -683,6 +701,7 @@ async fn describe(args: DescribeArgs) -> Result<()> {
     outln!("policy       {}", d.policy);
     outln!("budget       {} per student", d.default_budget);
     outln!("tokens       {}", if d.tokens_required { "required" } else { "not required" });
+    outln!("teacher id   {}", if d.teacher_id.is_empty() { "(none)" } else { &d.teacher_id });
     Ok(())
 }
 
@@ -704,18 +723,22 @@ impl Drop for Child {
     }
 }
 
-fn start_teacher(domain: &str, threads: usize) -> Result<(Child, String)> {
-    let dir = std::env::temp_dir().join(format!("teacher-bench-{}", std::process::id()));
+/// Start a teacher for the benchmark: on a redb ledger in a temp dir, or on the PostgreSQL ledger
+/// `postgres` (under a teacher id of its own).
+fn start_teacher(domain: &str, threads: usize, postgres: Option<&str>) -> Result<(Child, String)> {
+    let tag = if postgres.is_some() { "pg" } else { "redb" };
+    let dir = std::env::temp_dir().join(format!("teacher-bench-{}-{tag}", std::process::id()));
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let exe = std::env::current_exe().context("locating the teacher binary")?;
-    let mut child = std::process::Command::new(exe)
-        .args(["serve", "--domain", domain, "--listen", "127.0.0.1:0", "--log", "warn", "--worker-threads"])
+    let mut cmd = std::process::Command::new(exe);
+    cmd.args(["serve", "--domain", domain, "--listen", "127.0.0.1:0", "--log", "warn", "--worker-threads"])
         .arg(threads.to_string())
-        .arg("--ledger")
-        .arg(dir.join("bench.redb"))
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .context("starting a teacher")?;
+        .arg("--ledger");
+    match postgres {
+        Some(url) => cmd.arg(url).arg("--teacher-id").arg(format!("bench-{}", std::process::id())),
+        None => cmd.arg(dir.join("bench.redb")),
+    };
+    let mut child = cmd.stdout(std::process::Stdio::piped()).spawn().context("starting a teacher")?;
     let stdout = child.stdout.take().context("teacher stdout")?;
     let child = Child { child, dir };
     let mut lines = std::io::BufReader::new(stdout).lines();
@@ -735,10 +758,13 @@ fn start_teacher(domain: &str, threads: usize) -> Result<(Child, String)> {
 }
 
 fn bench_command(args: BenchArgs) -> Result<()> {
+    if args.addr.is_some() && args.postgres.is_some() {
+        bail!("--postgres starts its own teacher: not with --addr");
+    }
     let (child, addr) = match &args.addr {
         Some(a) => (None, a.clone()),
         None => {
-            let (c, a) = start_teacher(&args.domain, args.server_threads)?;
+            let (c, a) = start_teacher(&args.domain, args.server_threads, None)?;
             (Some(c), a)
         }
     };
@@ -754,10 +780,9 @@ fn bench_command(args: BenchArgs) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let load_before = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let report = rt.block_on(bench::run(&opts))?;
-    drop(rt);
     outln!(
         "teacher at {addr}{}",
-        if child.is_some() { " (started by the benchmark, durable ledger in a temp dir)" } else { "" }
+        if child.is_some() { " (started by the benchmark, durable redb ledger in a temp dir)" } else { "" }
     );
     outln!(
         "machine: {} cores, {}",
@@ -775,5 +800,49 @@ fn bench_command(args: BenchArgs) -> Result<()> {
     outln!("load average before the run: {}", load_before.split_whitespace().take(3).collect::<Vec<_>>().join(" "));
     out!("{report}");
     drop(child);
-    Ok(())
+    let Some(pg) = &args.postgres else { return Ok(()) };
+
+    // The same benchmark on a PostgreSQL ledger, then both side by side.
+    let dir = std::env::temp_dir().join(format!("teacher-bench-{}-postgres", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (cluster, url, shown) = if pg == "local" {
+        let c = policy_advice::ledger::pg_cluster::LocalCluster::start(&dir, true)
+            .map_err(|e| anyhow!("starting a local PostgreSQL for the benchmark: {e}"))?;
+        let url = c.url();
+        (
+            Some(c),
+            url,
+            "a local PostgreSQL started by the benchmark (unix socket, fsync and synchronous_commit on)".to_string(),
+        )
+    } else {
+        (None, pg.clone(), policy_advice::ledger::postgres::redact(pg))
+    };
+    let result = (|| -> Result<()> {
+        let (pg_child, pg_addr) = start_teacher(&args.domain, args.server_threads, Some(&url))?;
+        let mut pg_opts = opts.clone();
+        pg_opts.addr = pg_addr.clone();
+        let pg_report = rt.block_on(bench::run(&pg_opts))?;
+        drop(pg_child);
+        outln!();
+        outln!("teacher at {pg_addr} on a PostgreSQL ledger: {shown}");
+        out!("{pg_report}");
+        outln!();
+        outln!("charged throughput, redb vs PostgreSQL ledger (same run, same machine, queries/s):");
+        outln!("  {:<18} {:>7} {:>10} {:>11} {:>15}", "mode", "clients", "redb", "postgres", "postgres/redb");
+        for t in report.throughput.iter().filter(|t| t.charged) {
+            let Some(p) = pg_report.throughput.iter().find(|p| p.charged && p.mode == t.mode && p.clients == t.clients)
+            else {
+                continue;
+            };
+            let mode = match t.mode {
+                bench::Mode::Unary => "unary Advise".to_string(),
+                bench::Mode::Stream { window } => format!("AdviseStream w={window}"),
+            };
+            outln!("  {mode:<18} {:>7} {:>10.0} {:>11.0} {:>15.2}", t.clients, t.qps(), p.qps(), p.qps() / t.qps());
+        }
+        Ok(())
+    })();
+    drop(cluster);
+    let _ = std::fs::remove_dir_all(&dir);
+    result
 }

@@ -9,6 +9,13 @@
 # started comes back. The teachers' health check is the gRPC health service (`teacher health`).
 # With podman-compose (no registry, no systemd: health conditions are ignored) start the teachers,
 # poll `teacher health`, then the student: deploy/README.md, deploy/container-test.sh.
+#
+# Profile `replicated` (README "Across hosts"): one more logical teacher as three stateless
+# replicas (replica-1..3) over one shared PostgreSQL ledger (ledger-db). They share the teacher
+# id `grid-world-optimal-shared`, so a student that finds all three (network alias
+# `replicated-teacher`) counts one vote and fails over between them:
+#   docker compose -f deploy/compose.yaml --profile replicated up -d ledger-db replica-1 replica-2 replica-3
+# The database password is LEDGER_DB_PASSWORD from the environment (a default for a local try-out).
 
 x-teacher: &teacher
   image: policy-advice:0.1.0
@@ -91,6 +98,44 @@ services:
     hostname: teacher-10
     volumes:
       - ledger-10:/data
+  ledger-db:
+    profiles: [replicated]
+    image: docker.io/library/postgres:16-bookworm
+    environment:
+      POSTGRES_USER: teacher
+      POSTGRES_PASSWORD: ${LEDGER_DB_PASSWORD:-change-me}
+      POSTGRES_DB: ledger
+    networks: [advice]
+    volumes:
+      - ledger-db:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD", "pg_isready", "-U", "teacher", "-d", "ledger"]
+      interval: 5s
+      timeout: 3s
+      retries: 5
+      start_period: 10s
+    restart: unless-stopped
+    stop_grace_period: 30s
+  replica-1: &replica
+    <<: *teacher
+    profiles: [replicated]
+    hostname: replica-1
+    environment:
+      <<: *teacher-env
+      TEACHER_LEDGER: postgres://teacher:${LEDGER_DB_PASSWORD:-change-me}@ledger-db:5432/ledger
+      TEACHER_TEACHER_ID: grid-world-optimal-shared
+    networks:
+      advice:
+        aliases: [replicated-teacher]
+    depends_on:
+      ledger-db:
+        condition: service_healthy
+  replica-2:
+    <<: *replica
+    hostname: replica-2
+  replica-3:
+    <<: *replica
+    hostname: replica-3
   student:
     image: policy-advice:0.1.0
     command:
@@ -152,4 +197,5 @@ volumes:
   ledger-8: {}
   ledger-9: {}
   ledger-10: {}
+  ledger-db: {}
   student-data: {}

@@ -4,41 +4,18 @@
 
 mod common;
 
-use common::{ask, fingerprint, start};
+use common::{ask, fingerprint, start, wait_health, LIVE};
 use policy_advice::ledger::{FaultSwitch, Ledger, LedgerMeta, LedgerOptions};
 use policy_advice::policies::PolicyKind;
 use policy_advice::proto::v1::{AdviseBatchRequest, AdviseRequest, BudgetRequest};
-use policy_advice::service::client::connect;
 use policy_advice::service::{BudgetSpec, Teacher, TeacherConfig};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tonic::Code;
 use tonic_health::pb::health_check_response::ServingStatus;
-use tonic_health::pb::{health_client::HealthClient, HealthCheckRequest};
 
 fn config(dir: &tempfile::TempDir, domain: &str) -> TeacherConfig {
     TeacherConfig::new(domain, PolicyKind::Optimal, dir.path().join("ledger.redb"))
-}
-
-/// A liveness bound, not a timing assertion: on a loaded 2-core machine an answer takes
-/// milliseconds; a starved teacher never answers.
-const LIVE: Duration = Duration::from_secs(10);
-
-/// Wait (through the health service's Watch stream, no polling) until the teacher reports `want`.
-async fn wait_health(url: &str, want: ServingStatus) {
-    let mut h = HealthClient::new(connect(url, None).await.unwrap());
-    let mut watch =
-        h.watch(HealthCheckRequest { service: "advice.v1.Teacher".into() }).await.expect("watch").into_inner();
-    tokio::time::timeout(LIVE, async {
-        loop {
-            let s = watch.message().await.expect("health stream").expect("health update");
-            if s.status() == want {
-                break;
-            }
-        }
-    })
-    .await
-    .unwrap_or_else(|_| panic!("health never became {want:?}"));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -6,4 +6,9 @@ resources:
   - teacher-service.yaml
   - teacher-statefulset.yaml
   - teacher-pdb.yaml
+  - ledger-db-secret.yaml
+  - ledger-db-service.yaml
+  - ledger-db-statefulset.yaml
+  - teacher-replicated-deployment.yaml
+  - teacher-replicated-pdb.yaml
   - student-job.yaml

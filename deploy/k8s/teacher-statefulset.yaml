@@ -25,6 +25,7 @@ spec:
     metadata:
       labels:
         app.kubernetes.io/name: teacher
+        app.kubernetes.io/component: teacher
         app.kubernetes.io/part-of: policy-advice
       annotations:
         prometheus.io/scrape: "true"

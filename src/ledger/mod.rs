@@ -56,6 +56,20 @@
 //!   proving that a write can be made durable again, before it takes charges again. Meanwhile
 //!   [`Ledger::healthy`] is false (the teacher's health check says NOT_SERVING) and new charges
 //!   are refused at once; re-asks of recorded pairs are still answered.
+//!
+//! # Backends
+//! [`Ledger::open`] opens a redb file (above); [`Ledger::open_location`] also takes a
+//! `postgres://` URL, a ledger shared by the replicas of one logical teacher ([`postgres`]).
+//! Both share the job queue, the index and the outcomes; only the writer differs.
+//!
+//! # Teacher id
+//! Every ledger names the logical teacher it belongs to ([`Ledger::teacher_id`], told by
+//! `Describe`): [`LedgerOptions::teacher_id`] if given, else for redb an id made when the file was
+//! created and kept in it (so two teachers with their own files never look like one), for
+//! PostgreSQL [`postgres::default_teacher_id`].
+
+pub mod pg_cluster;
+pub mod postgres;
 
 use redb::{Database, Durability, ReadableTable, StorageBackend, TableDefinition};
 use std::collections::HashMap;
@@ -247,6 +261,8 @@ pub struct LedgerOptions {
     pub retry_interval: Duration,
     /// Fault injection for tests: the storage fails its writes while the switch is on.
     pub faults: Option<Arc<FaultSwitch>>,
+    /// The logical teacher's id (see the module docs); `None`: the ledger's own.
+    pub teacher_id: Option<String>,
 }
 
 impl Default for LedgerOptions {
@@ -258,6 +274,7 @@ impl Default for LedgerOptions {
             budget_change: false,
             retry_interval: Duration::from_secs(1),
             faults: None,
+            teacher_id: None,
         }
     }
 }
@@ -368,6 +385,7 @@ struct Shared {
     index: RwLock<Index>,
     stats: LedgerStats,
     closed: AtomicBool,
+    teacher_id: String,
 }
 
 /// The durable per-student budget ledger. Cheap to share behind an `Arc`; all methods take `&self`.
@@ -375,6 +393,8 @@ pub struct Ledger {
     shared: Arc<Shared>,
     tx: mpsc::Sender<Message>,
     writer: Mutex<Option<std::thread::JoinHandle<()>>>,
+    /// The database of a PostgreSQL ledger (`None`: redb).
+    remote: Option<Arc<postgres::Remote>>,
 }
 
 impl std::fmt::Debug for Ledger {
@@ -436,6 +456,10 @@ impl Ledger {
         let shown = path.display().to_string();
         let db = open_db(path, &shown, options.init, options.faults.clone())?;
         let (index, next_seq) = guarded(&shown, || Self::load(&db, &shown, meta, budget, options.budget_change))?;
+        let teacher_id = match &options.teacher_id {
+            Some(id) => id.clone(),
+            None => guarded(&shown, || stored_teacher_id(&db, &shown, path))?,
+        };
         let shared = Arc::new(Shared {
             path: shown,
             file: path.to_path_buf(),
@@ -445,6 +469,7 @@ impl Ledger {
             index: RwLock::new(index),
             stats: LedgerStats::default(),
             closed: AtomicBool::new(false),
+            teacher_id,
         });
         let (tx, rx) = mpsc::channel(options.queue.max(1));
         let writer_shared = shared.clone();
@@ -455,7 +480,46 @@ impl Ledger {
             .name("ledger-writer".into())
             .spawn(move || writer_loop(db, writer_shared, rx, next_seq, max_batch, retry, meta))
             .map_err(|e| LedgerError::Storage { path: shared.path.clone(), message: format!("writer thread: {e}") })?;
-        Ok(Ledger { shared, tx, writer: Mutex::new(Some(writer)) })
+        Ok(Ledger { shared, tx, writer: Mutex::new(Some(writer)), remote: None })
+    }
+
+    /// Open the ledger `location` names: a `postgres://` or `postgresql://` URL opens the
+    /// PostgreSQL backend ([`postgres`]), anything else is a redb file ([`Ledger::open`]).
+    pub fn open_location(
+        location: &Path,
+        meta: &LedgerMeta,
+        budget: u64,
+        options: LedgerOptions,
+    ) -> Result<Ledger, LedgerError> {
+        match location.to_str() {
+            Some(url) if postgres::is_url(url) => postgres::open(url, meta, budget, options),
+            _ => Ledger::open(location, meta, budget, options),
+        }
+    }
+
+    /// The logical teacher this ledger belongs to (see the module docs).
+    pub fn teacher_id(&self) -> &str {
+        &self.shared.teacher_id
+    }
+
+    /// Whether this is a PostgreSQL ledger (shared by replicas) rather than a redb file.
+    pub fn is_shared(&self) -> bool {
+        self.remote.is_some()
+    }
+
+    /// Units spent by `student`, up to date: for redb the index (it has every charge), for
+    /// PostgreSQL a read of the database (other replicas charge too).
+    pub async fn spent_now(&self, student: &str) -> Result<u64, LedgerError> {
+        match &self.remote {
+            None => Ok(self.spent(student)),
+            Some(r) => {
+                let spent = r
+                    .spent(student)
+                    .await
+                    .map_err(|message| LedgerError::Unavailable { path: self.shared.path.clone(), message })?;
+                Ok(spent.max(self.spent(student)))
+            }
+        }
     }
 
     fn load(
@@ -667,6 +731,36 @@ fn recover(shared: &Shared, meta: &LedgerMeta) -> Result<(Database, u64), Ledger
     }
     tracing::info!(ledger = %shared.path, records, "ledger recovered: charges are recorded again");
     Ok((db, next_seq))
+}
+
+/// The teacher id kept in a redb ledger, made (and committed) the first time it is asked for:
+/// a digest of the file's path, the time and the process, so that two ledger files never share
+/// one.
+fn stored_teacher_id(db: &Database, shown: &str, file: &Path) -> Result<String, LedgerError> {
+    use sha2::Digest;
+    let err = storage(shown);
+    if let Some(id) = db
+        .begin_read()
+        .map_err(|e| err(&e))?
+        .open_table(META)
+        .map_err(|e| err(&e))?
+        .get("teacher_id")
+        .map_err(|e| err(&e))?
+    {
+        return Ok(id.value().to_string());
+    }
+    let mut h = sha2::Sha256::new();
+    h.update(std::fs::canonicalize(file).unwrap_or_else(|_| file.to_path_buf()).display().to_string());
+    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    h.update(now.as_nanos().to_le_bytes());
+    h.update(std::process::id().to_le_bytes());
+    let id: String = h.finalize().iter().take(8).map(|b| format!("{b:02x}")).collect();
+    let id = format!("redb-{id}");
+    let mut w = db.begin_write().map_err(|e| err(&e))?;
+    w.set_durability(Durability::Immediate);
+    w.open_table(META).map_err(|e| err(&e))?.insert("teacher_id", id.as_str()).map_err(|e| err(&e))?;
+    w.commit().map_err(|e| err(&e))?;
+    Ok(id)
 }
 
 fn writer_loop(

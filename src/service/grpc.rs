@@ -120,7 +120,9 @@ impl Inner {
             Peek::Recorded { action, spent } => {
                 Ok(Started::Done(AdviseResponse { state, action, budget_left: self.left(spent), charged: false }))
             }
-            Peek::New { spent } if spent >= self.info.budget => {
+            // A shared (PostgreSQL) ledger's index does not know every replica's records: a pair
+            // another replica charged must still be answered, so only the ledger can refuse.
+            Peek::New { spent } if spent >= self.info.budget && !self.ledger.is_shared() => {
                 Err(AdviceError::BudgetExhausted { student: student.to_string(), budget: self.info.budget, spent })
             }
             Peek::New { .. } => Ok(Started::Queued(self.ledger.submit(student, vec![(state, action)]).await?)),
@@ -199,7 +201,7 @@ impl Inner {
         }
         if !to_charge.is_empty() {
             let spent = self.ledger.spent(&student);
-            if spent >= self.info.budget {
+            if spent >= self.info.budget && !self.ledger.is_shared() {
                 for &i in &slots {
                     results[i] = Some(Err(AdviceError::BudgetExhausted {
                         student: student.clone(),
@@ -229,13 +231,13 @@ impl Inner {
         Ok(AdviseBatchResponse { results, budget_left: self.left(self.ledger.spent(&student)), charged })
     }
 
-    fn budget(
+    async fn budget(
         &self,
         metadata: &tonic::metadata::MetadataMap,
         req: BudgetRequest,
     ) -> Result<BudgetResponse, AdviceError> {
         let student = authorize(self.tokens.as_ref(), metadata, &req.student_id)?;
-        let spent = self.ledger.spent(&student);
+        let spent = self.ledger.spent_now(&student).await?;
         Ok(BudgetResponse { student_id: student, spent, left: self.left(spent), total: self.info.budget })
     }
 
@@ -251,6 +253,7 @@ impl Inner {
             default_budget: i.budget,
             action_names: i.action_names.clone(),
             tokens_required: self.tokens.is_some(),
+            teacher_id: self.ledger.teacher_id().to_string(),
         })
     }
 
@@ -421,6 +424,6 @@ impl Teacher for GrpcTeacher {
     async fn budget(&self, request: Request<BudgetRequest>) -> Result<Response<BudgetResponse>, Status> {
         let inner = &self.inner;
         let (metadata, _, req) = request.into_parts();
-        inner.call(Rpc::Budget, async { inner.budget(&metadata, req) }).await
+        inner.call(Rpc::Budget, async { inner.budget(&metadata, req).await }).await
     }
 }

@@ -167,7 +167,8 @@ pub struct TeacherConfig {
     pub domain: String,
     /// The teacher's policy.
     pub policy: PolicyKind,
-    /// The ledger file (created if missing).
+    /// The ledger: a redb file (created if missing), or a `postgres://` URL of a database shared
+    /// by the replicas of one logical teacher (see [`Ledger::open_location`]).
     pub ledger: PathBuf,
     /// Each student's budget.
     pub budget: BudgetSpec,
@@ -273,10 +274,10 @@ impl Teacher {
             )));
         }
         let meta = LedgerMeta { fingerprint: info.fingerprint.clone(), policy: info.policy.clone() };
-        let ledger = Ledger::open(&config.ledger, &meta, budget, config.ledger_options.clone())?;
+        let ledger = Ledger::open_location(&config.ledger, &meta, budget, config.ledger_options.clone())?;
         tracing::info!(
             task = %info.task, fingerprint = %info.fingerprint, states = info.n_states, policy = %info.policy,
-            budget, ledger = %config.ledger.display(), students = ledger.students(), "teacher ready"
+            budget, ledger = %ledger.path(), teacher_id = %ledger.teacher_id(), students = ledger.students(), "teacher ready"
         );
         Ok(Teacher {
             inner: Arc::new(Inner {

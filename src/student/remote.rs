@@ -31,6 +31,18 @@
 //!
 //! A failed lookup keeps the current set (a resolver hiccup must not drop every teacher); a
 //! successful empty answer drops them all. At most [`Discovery::max_teachers`] slots are made.
+//!
+//! # Replicas: one vote per logical teacher
+//! `Describe` tells each address's teacher id; addresses (listed or discovered) that report the
+//! same non-empty id are replicas of one logical teacher over one shared ledger. A round asks
+//! **one** replica of each logical teacher, so it votes once however many addresses it has: the
+//! replica that answered last (else the first in slot order). If that query fails in transport
+//! (the replica is down, its connection dropped) the next replica is asked at once, inside the
+//! same round and deadline, with the same request: the shared ledger makes the retry free if
+//! the first replica had charged it. Replicas not asked in a round reply `Unavailable`
+//! ("standby", counted in [`TeacherStatus::standby`], not as a failure). A slot is described
+//! before its first round, so that its id is known before it can vote. An empty id (a teacher
+//! older than the field) makes the address a teacher of its own, as before.
 
 use crate::advisor::{Advisor, Reply};
 use crate::proto::v1::{AdviseRequest, DescribeRequest};
@@ -244,6 +256,8 @@ pub struct TeacherStatus {
     pub addr: String,
     /// Its policy kind, once it has described itself.
     pub policy: Option<String>,
+    /// Its logical teacher id, once it has described itself (`None` or empty: none told).
+    pub teacher_id: Option<String>,
     /// Whether its fingerprint has been checked.
     pub verified: bool,
     /// Whether its last contact succeeded (a teacher that refused the student is not alive).
@@ -268,6 +282,8 @@ pub struct TeacherStatus {
     pub skipped: u64,
     /// Rounds in which the teacher was not asked because it had left the discovery answer.
     pub absent: u64,
+    /// Rounds in which another replica of the same logical teacher was asked instead.
+    pub standby: u64,
     /// Last error seen, if any.
     pub last_error: Option<String>,
 }
@@ -277,6 +293,33 @@ struct Teacher {
     status: TeacherStatus,
     consecutive_failures: u32,
     down_until: Option<Instant>,
+}
+
+/// How far a round got with one slot's query (shared with the query while it runs, so that a
+/// query cut short by early close or the deadline still tells what happened).
+#[derive(Debug, Default)]
+enum Attempt {
+    /// Never started (a replica on standby).
+    #[default]
+    Untried,
+    /// Started, no failure yet.
+    Trying,
+    /// Failed in transport; `settled`: the round moved on to another replica.
+    Failed { message: String, settled: bool },
+}
+
+type AttemptCell = Arc<std::sync::Mutex<Attempt>>;
+
+fn set_attempt(cell: &AttemptCell, a: Attempt) {
+    *cell.lock().unwrap_or_else(|p| p.into_inner()) = a;
+}
+
+/// What `Describe` told.
+#[derive(Clone)]
+struct Described {
+    client: Client,
+    policy: String,
+    teacher_id: String,
 }
 
 /// The outcome of one teacher's query within a round.
@@ -293,6 +336,21 @@ enum Outcome {
 }
 
 impl Teacher {
+    fn verified(&mut self, d: Described) {
+        self.client = Some(d.client);
+        self.status.policy = Some(d.policy);
+        self.status.teacher_id = Some(d.teacher_id);
+        self.status.verified = true;
+    }
+
+    /// The key grouping replicas: the teacher id, or the slot itself when none was told.
+    fn group_key(&self, slot: usize) -> String {
+        match self.status.teacher_id.as_deref() {
+            Some(id) if !id.is_empty() => format!("id:{id}"),
+            _ => format!("slot:{slot}"),
+        }
+    }
+
     fn new(addr: String, discovered: bool, present: bool) -> Teacher {
         Teacher {
             client: None,
@@ -341,6 +399,8 @@ pub struct RemoteAdvisor {
     task: String,
     teachers: Vec<Teacher>,
     discovery: Option<Discovered>,
+    /// Per logical teacher id, the slot that answered last (asked first next round).
+    preferred: HashMap<String, usize>,
 }
 
 impl Drop for RemoteAdvisor {
@@ -389,6 +449,7 @@ impl RemoteAdvisor {
             task: task.to_string(),
             teachers: addrs.iter().map(|a| Teacher::new(a.clone(), false, true)).collect(),
             discovery: None,
+            preferred: HashMap::new(),
         };
         if let Some(spec) = discovery {
             if spec.interval < MIN_DNS_INTERVAL {
@@ -425,10 +486,8 @@ impl RemoteAdvisor {
         for (&i, r) in todo.iter().zip(results) {
             let t = &mut self.teachers[i];
             match r {
-                Ok((client, policy)) => {
-                    t.client = Some(client);
-                    t.status.policy = Some(policy);
-                    t.status.verified = true;
+                Ok(d) => {
+                    t.verified(d);
                     t.status.alive = true;
                 }
                 Err(DescribeFailure::Fatal(e)) => return Err(e),
@@ -526,8 +585,53 @@ impl RemoteAdvisor {
         }
     }
 
+    /// Describe every slot that could be asked this round but has not described itself yet, so
+    /// that its teacher id is known before it votes. A refusal makes it refused (as in a round);
+    /// a teacher that is down cools down.
+    async fn verify_pending(&mut self) {
+        let now = Instant::now();
+        let todo: Vec<usize> = (0..self.teachers.len())
+            .filter(|&i| {
+                let t = &self.teachers[i];
+                t.status.present && !t.status.verified && !t.status.refused && !t.down_until.is_some_and(|u| u > now)
+            })
+            .collect();
+        if todo.is_empty() {
+            return;
+        }
+        let checks: Vec<_> = todo.iter().map(|&i| self.describe(i)).collect();
+        let results = futures_util::future::join_all(checks).await;
+        for (&i, r) in todo.iter().zip(results) {
+            match r {
+                Ok(d) => self.teachers[i].verified(d),
+                Err(DescribeFailure::Fatal(e)) => {
+                    let t = &mut self.teachers[i];
+                    tracing::warn!(teacher = %t.status.addr, error = %e, "teacher refused the student; it no longer votes");
+                    t.status.refused = true;
+                    t.status.alive = false;
+                    t.status.last_error = Some(e.to_string());
+                }
+                Err(DescribeFailure::Down(message)) => self.failed(i, message),
+            }
+        }
+    }
+
+    /// Count a transport failure of slot `i`: not alive, cooling down.
+    fn failed(&mut self, i: usize, message: String) {
+        let t = &mut self.teachers[i];
+        if t.status.alive {
+            tracing::warn!(teacher = %t.status.addr, %message, "teacher failed; it does not vote until it answers again");
+        }
+        t.status.alive = false;
+        t.status.failures += 1;
+        t.consecutive_failures += 1;
+        let cooldown = (self.options.backoff * 2u32.saturating_pow(t.consecutive_failures)).min(MAX_COOLDOWN);
+        t.down_until = Some(Instant::now() + cooldown);
+        t.status.last_error = Some(message);
+    }
+
     /// Connect to teacher `i` and check its fingerprint.
-    fn describe(&self, i: usize) -> impl std::future::Future<Output = Result<(Client, String), DescribeFailure>> {
+    fn describe(&self, i: usize) -> impl std::future::Future<Output = Result<Described, DescribeFailure>> {
         let addr = self.teachers[i].status.addr.clone();
         let existing = self.teachers[i].client.clone();
         let mut tls = self.options.tls.clone();
@@ -575,7 +679,7 @@ impl RemoteAdvisor {
                         message: "the teacher requires a bearer token (--token)".into(),
                     }));
                 }
-                Ok((client, d.policy))
+                Ok(Described { client, policy: d.policy, teacher_id: d.teacher_id })
             };
             match tokio::time::timeout(timeout, attempt).await {
                 Ok(r) => r,
@@ -608,8 +712,9 @@ impl RemoteAdvisor {
         &self,
         i: usize,
         state: usize,
-        failed: Arc<std::sync::Mutex<Option<String>>>,
-    ) -> impl std::future::Future<Output = (usize, Option<(Client, String)>, Outcome)> {
+        retries: u32,
+        attempt_cell: AttemptCell,
+    ) -> impl std::future::Future<Output = (usize, Option<Described>, Outcome)> {
         let needs_describe = !self.teachers[i].status.verified;
         let describe = needs_describe.then(|| self.describe(i));
         let client = self.teachers[i].client.clone();
@@ -618,11 +723,12 @@ impl RemoteAdvisor {
             fingerprint: self.fingerprint.clone(),
             state: state as u64,
         };
-        let (retries, backoff) = (self.options.retries, self.options.backoff);
+        let backoff = self.options.backoff;
         async move {
+            set_attempt(&attempt_cell, Attempt::Trying);
             let (mut client, described) = match (describe, client) {
                 (Some(d), _) => match d.await {
-                    Ok((c, policy)) => (c.clone(), Some((c, policy))),
+                    Ok(d) => (d.client.clone(), Some(d)),
                     Err(DescribeFailure::Fatal(e)) => return (i, None, Outcome::Refused(e.to_string())),
                     Err(DescribeFailure::Down(m)) => return (i, None, Outcome::Failed(m)),
                 },
@@ -643,8 +749,13 @@ impl RemoteAdvisor {
                             return (i, described, Outcome::Refused(format!("{code}: {}", s.message())))
                         }
                         code if attempt < retries => {
-                            *failed.lock().unwrap_or_else(|p| p.into_inner()) =
-                                Some(format!("{code}: {}", crate::text::truncate(s.message(), 300)));
+                            set_attempt(
+                                &attempt_cell,
+                                Attempt::Failed {
+                                    message: format!("{code}: {}", crate::text::truncate(s.message(), 300)),
+                                    settled: false,
+                                },
+                            );
                             attempt += 1;
                             tokio::time::sleep(delay).await;
                             delay *= 2;
@@ -656,8 +767,51 @@ impl RemoteAdvisor {
         }
     }
 
+    /// One logical teacher's query: its replicas `members` (preferred first) in turn, moving on
+    /// at once when one fails in transport; the last one retries as a lone teacher would.
+    fn query_group(
+        &self,
+        members: Vec<usize>,
+        state: usize,
+        cells: &[AttemptCell],
+    ) -> impl std::future::Future<Output = (usize, Option<Described>, Outcome)> {
+        let n = members.len();
+        let tries: Vec<_> = members
+            .iter()
+            .enumerate()
+            .map(|(k, &i)| {
+                let retries = if k + 1 < n { 0 } else { self.options.retries };
+                (Arc::clone(&cells[i]), self.query(i, state, retries, Arc::clone(&cells[i])))
+            })
+            .collect();
+        async move {
+            let mut last = None;
+            for (k, (cell, q)) in tries.into_iter().enumerate() {
+                let (i, described, outcome) = q.await;
+                match outcome {
+                    Outcome::Failed(message) if k + 1 < n => {
+                        // Moved on: this replica's failure is final for the round.
+                        set_attempt(
+                            &cell,
+                            Attempt::Failed {
+                                message: format!("{message} (failed over to another replica)"),
+                                settled: true,
+                            },
+                        );
+                        last = Some((i, described));
+                        continue;
+                    }
+                    other => return (i, described, other),
+                }
+            }
+            let (i, described) = last.expect("a group has at least one member");
+            (i, described, Outcome::Failed("no replica answered".into()))
+        }
+    }
+
     async fn round(&mut self, state: usize) -> Vec<Reply> {
         self.poll_discovery();
+        self.verify_pending().await;
         let now = Instant::now();
         let n = self.teachers.len();
         let mut replies: Vec<Option<Reply>> = vec![None; n];
@@ -675,9 +829,25 @@ impl RemoteAdvisor {
                 asked.push(i);
             }
         }
-        let failed: Vec<Arc<std::sync::Mutex<Option<String>>>> = (0..n).map(|_| Arc::default()).collect();
+        // One query per logical teacher: its replicas in turn, the one that answered last first.
+        let mut groups: Vec<(String, Vec<usize>)> = Vec::new();
+        for &i in &asked {
+            let key = self.teachers[i].group_key(i);
+            match groups.iter_mut().find(|(k, _)| *k == key) {
+                Some((_, members)) => members.push(i),
+                None => groups.push((key, vec![i])),
+            }
+        }
+        for (key, members) in &mut groups {
+            if let Some(&p) = self.preferred.get(key.as_str()) {
+                if let Some(pos) = members.iter().position(|&m| m == p) {
+                    members[..=pos].rotate_right(1);
+                }
+            }
+        }
+        let cells: Vec<AttemptCell> = (0..n).map(|_| Arc::default()).collect();
         let mut pending: FuturesUnordered<_> =
-            asked.into_iter().map(|i| self.query(i, state, Arc::clone(&failed[i]))).collect();
+            groups.iter().map(|(_, members)| self.query_group(members.clone(), state, &cells)).collect();
         let deadline = now + self.options.deadline;
         let mut votes: HashMap<usize, usize> = HashMap::new();
         let mut outstanding = pending.len();
@@ -685,15 +855,13 @@ impl RemoteAdvisor {
         while outstanding > 0 {
             let next = tokio::time::timeout_at(deadline, pending.next()).await;
             let Ok(Some((i, described, outcome))) = next else { break };
-            if let Some((client, policy)) = described {
-                let t = &mut self.teachers[i];
-                t.client = Some(client);
-                t.status.policy = Some(policy);
-                t.status.verified = true;
+            if let Some(d) = described {
+                self.teachers[i].verified(d);
             }
             outstanding -= 1;
             if let Outcome::Answer { action, .. } = outcome {
                 *votes.entry(action).or_default() += 1;
+                self.preferred.insert(self.teachers[i].group_key(i), i);
             }
             outcomes.push((i, outcome));
             if self.options.early_close && decided(&votes, outstanding, self.options.quorum) {
@@ -702,13 +870,26 @@ impl RemoteAdvisor {
         }
         let timed_out = Instant::now() >= deadline;
         drop(pending);
-        // A query cut short while it was retrying a transport failure: its teacher failed.
-        for (i, f) in failed.iter().enumerate() {
-            if replies[i].is_none() && !outcomes.iter().any(|(j, _)| *j == i) {
-                if let Some(message) = f.lock().unwrap_or_else(|p| p.into_inner()).take() {
-                    outcomes.push((i, Outcome::Failed(format!("{message} (then cut short while retrying)"))));
-                }
+        // Slots without an outcome: replicas that failed over, queries cut short while retrying
+        // a transport failure (their teacher failed), replicas never tried (standby).
+        let mut standby = Vec::new();
+        for &i in &asked {
+            if outcomes.iter().any(|(j, _)| *j == i) {
+                continue;
             }
+            match std::mem::take(&mut *cells[i].lock().unwrap_or_else(|p| p.into_inner())) {
+                Attempt::Failed { message, settled: true } => outcomes.push((i, Outcome::Failed(message))),
+                Attempt::Failed { message, settled: false } => {
+                    outcomes.push((i, Outcome::Failed(format!("{message} (then cut short while retrying)"))))
+                }
+                Attempt::Untried if groups.iter().any(|(_, m)| m.len() > 1 && m.contains(&i)) => standby.push(i),
+                Attempt::Untried | Attempt::Trying => {}
+            }
+        }
+        for i in standby {
+            self.teachers[i].status.standby += 1;
+            let id = self.teachers[i].status.teacher_id.clone().unwrap_or_default();
+            replies[i] = Some(Reply::Unavailable(format!("standby: another replica of teacher {id} was asked")));
         }
         for (i, outcome) in outcomes {
             let t = &mut self.teachers[i];
@@ -733,16 +914,7 @@ impl RemoteAdvisor {
                     Reply::Unavailable(message)
                 }
                 Outcome::Failed(message) => {
-                    if t.status.alive {
-                        tracing::warn!(teacher = %t.status.addr, %message, "teacher failed; it does not vote until it answers again");
-                    }
-                    t.status.alive = false;
-                    t.status.failures += 1;
-                    t.consecutive_failures += 1;
-                    let cooldown =
-                        (self.options.backoff * 2u32.saturating_pow(t.consecutive_failures)).min(MAX_COOLDOWN);
-                    t.down_until = Some(Instant::now() + cooldown);
-                    t.status.last_error = Some(message.clone());
+                    self.failed(i, message.clone());
                     Reply::Unavailable(message)
                 }
             });

@@ -1,11 +1,13 @@
 //! Helpers shared by the teacher's integration tests: in-process teachers on 127.0.0.1:0,
-//! the real `teacher` binary as a child process, and test certificates.
+//! the real `teacher` binary as a child process, test certificates, health waits and a
+//! throwaway PostgreSQL server.
 #![allow(dead_code)]
 
 use policy_advice::proto::v1::{AdviseRequest, DescribeRequest};
 use policy_advice::service::client::{connect, teacher_client, Client, ClientTls};
 use policy_advice::service::{serve, ServeError, TeacherConfig};
 use std::net::SocketAddr;
+use std::time::Duration;
 use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::net::TcpListener;
 use tokio::sync::oneshot;
@@ -178,4 +180,40 @@ impl Binary {
         // SAFETY: kill(2) on the pid of our own child, not yet reaped.
         assert_eq!(unsafe { libc::kill(pid, sig) }, 0);
     }
+}
+
+/// A liveness bound, not a timing assertion: on a loaded 2-core machine an answer takes
+/// milliseconds; a starved teacher never answers.
+pub const LIVE: Duration = Duration::from_secs(10);
+
+/// Wait (through the health service's Watch stream, no polling) until the teacher reports `want`.
+pub async fn wait_health(url: &str, want: tonic_health::pb::health_check_response::ServingStatus) {
+    use tonic_health::pb::{health_client::HealthClient, HealthCheckRequest};
+    let mut h = HealthClient::new(connect(url, None).await.unwrap());
+    let mut watch =
+        h.watch(HealthCheckRequest { service: "advice.v1.Teacher".into() }).await.expect("watch").into_inner();
+    tokio::time::timeout(LIVE, async {
+        loop {
+            let s = watch.message().await.expect("health stream").expect("health update");
+            if s.status() == want {
+                break;
+            }
+        }
+    })
+    .await
+    .unwrap_or_else(|_| panic!("health never became {want:?}"));
+}
+
+/// A throwaway PostgreSQL server in `dir` (see `policy_advice::ledger::pg_cluster`), or `None`
+/// with a skip line when PostgreSQL is not installed. Under CI (`CI=true`) a missing
+/// PostgreSQL fails the test: `.ci/run` installs it.
+pub fn postgres(dir: &std::path::Path, test: &str) -> Option<policy_advice::ledger::pg_cluster::LocalCluster> {
+    use policy_advice::ledger::pg_cluster;
+    if pg_cluster::binaries().is_none() {
+        let ci = std::env::var("CI").is_ok_and(|v| v == "true");
+        assert!(!ci, "CI=true but PostgreSQL is not installed (apt-get install postgresql; .ci/run installs it)");
+        eprintln!("SKIP {test}: PostgreSQL is not installed (apt-get install postgresql, or set PG_BIN)");
+        return None;
+    }
+    Some(pg_cluster::LocalCluster::start(dir, false).expect("start a local PostgreSQL"))
 }
