@@ -776,10 +776,14 @@ fn bench_command(args: BenchArgs) -> Result<()> {
     opts.connections = args.connections;
     opts.stream_window = args.stream_window;
     // The load generator runs on one thread, like a student daemon's network loop; the other
-    // core is left to the teacher.
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    // core is left to the teacher. A runtime per run: dropping it closes the run's connections,
+    // so that its teacher stops at once.
+    let run = |opts: &BenchOptions| -> Result<bench::BenchReport> {
+        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+        Ok(rt.block_on(bench::run(opts))?)
+    };
     let load_before = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    let report = rt.block_on(bench::run(&opts))?;
+    let report = run(&opts)?;
     outln!(
         "teacher at {addr}{}",
         if child.is_some() { " (started by the benchmark, durable redb ledger in a temp dir)" } else { "" }
@@ -821,7 +825,7 @@ fn bench_command(args: BenchArgs) -> Result<()> {
         let (pg_child, pg_addr) = start_teacher(&args.domain, args.server_threads, Some(&url))?;
         let mut pg_opts = opts.clone();
         pg_opts.addr = pg_addr.clone();
-        let pg_report = rt.block_on(bench::run(&pg_opts))?;
+        let pg_report = run(&pg_opts)?;
         drop(pg_child);
         outln!();
         outln!("teacher at {pg_addr} on a PostgreSQL ledger: {shown}");

@@ -69,6 +69,14 @@ if ((${#compose[@]})); then
         n=$("${compose[@]}" -f "$here/compose.yaml" config --services 2>/dev/null | grep -c '^teacher-')
         if [[ "$n" == 10 ]]; then report "compose config" PASS "${compose[*]}, $n teachers"
         else report "compose config" FAIL "expected 10 teachers, found $n"; fi
+        # Profile `replicated`: three replicas of one teacher over the ledger-db PostgreSQL.
+        svcs=$("${compose[@]}" -f "$here/compose.yaml" --profile replicated config --services 2>&1)
+        r=$(grep -c '^replica-' <<<"$svcs")
+        if [[ "$r" == 3 ]] && grep -qx 'ledger-db' <<<"$svcs"; then
+            report "compose replicated" PASS "$r replicas + ledger-db"
+        else
+            echo "$svcs"; report "compose replicated" FAIL "expected replica-1..3 and ledger-db, found $r replicas"
+        fi
     else
         cat "$tmp/compose"; report "compose config" FAIL
     fi
