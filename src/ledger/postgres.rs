@@ -642,3 +642,25 @@ async fn run_batch(pool: &Pool, teacher: &str, jobs: &[Job]) -> Result<Decided, 
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn urls_passwords_and_ids() {
+        assert!(is_url("postgres://h/db") && is_url("postgresql:///db?host=/tmp") && !is_url("/data/ledger.redb"));
+        assert_eq!(redact("postgres://teacher:s3cret@db:5432/ledger"), "postgres://teacher:***@db:5432/ledger");
+        assert_eq!(redact("postgres://teacher@db/ledger"), "postgres://teacher@db/ledger");
+        assert_eq!(redact("postgresql:///l?host=/x&password=p&user=u"), "postgresql:///l?host=/x&password=***&user=u");
+        let a = LedgerMeta { fingerprint: "fp".into(), policy: "optimal".into() };
+        let b = LedgerMeta { policy: "worst".into(), ..a.clone() };
+        assert_eq!(default_teacher_id(&a), default_teacher_id(&a.clone()));
+        assert_ne!(default_teacher_id(&a), default_teacher_id(&b));
+        assert!(check_teacher_id(&default_teacher_id(&a)).is_ok());
+        assert!(check_teacher_id("grid-world-optimal-shared").is_ok());
+        for bad in ["", "a b", "x/y", &"x".repeat(MAX_TEACHER_ID + 1)] {
+            assert!(check_teacher_id(bad).is_err(), "{bad:?}");
+        }
+    }
+}

@@ -587,8 +587,9 @@ impl RemoteAdvisor {
 
     /// Describe every slot that could be asked this round but has not described itself yet, so
     /// that its teacher id is known before it votes. A refusal makes it refused (as in a round);
-    /// a teacher that is down cools down.
-    async fn verify_pending(&mut self) {
+    /// a teacher that is down cools down. Returns the slots that failed or were refused, with
+    /// the message that is their reply in this round.
+    async fn verify_pending(&mut self) -> HashMap<usize, String> {
         let now = Instant::now();
         let todo: Vec<usize> = (0..self.teachers.len())
             .filter(|&i| {
@@ -596,8 +597,9 @@ impl RemoteAdvisor {
                 t.status.present && !t.status.verified && !t.status.refused && !t.down_until.is_some_and(|u| u > now)
             })
             .collect();
+        let mut unanswered = HashMap::new();
         if todo.is_empty() {
-            return;
+            return unanswered;
         }
         let checks: Vec<_> = todo.iter().map(|&i| self.describe(i)).collect();
         let results = futures_util::future::join_all(checks).await;
@@ -610,10 +612,15 @@ impl RemoteAdvisor {
                     t.status.refused = true;
                     t.status.alive = false;
                     t.status.last_error = Some(e.to_string());
+                    unanswered.insert(i, e.to_string());
                 }
-                Err(DescribeFailure::Down(message)) => self.failed(i, message),
+                Err(DescribeFailure::Down(message)) => {
+                    self.failed(i, message.clone());
+                    unanswered.insert(i, message);
+                }
             }
         }
+        unanswered
     }
 
     /// Count a transport failure of slot `i`: not alive, cooling down.
@@ -811,13 +818,15 @@ impl RemoteAdvisor {
 
     async fn round(&mut self, state: usize) -> Vec<Reply> {
         self.poll_discovery();
-        self.verify_pending().await;
+        let mut unverified = self.verify_pending().await;
         let now = Instant::now();
         let n = self.teachers.len();
         let mut replies: Vec<Option<Reply>> = vec![None; n];
         let mut asked = Vec::with_capacity(n);
         for (i, (t, reply)) in self.teachers.iter_mut().zip(replies.iter_mut()).enumerate() {
-            if !t.status.present {
+            if let Some(message) = unverified.remove(&i) {
+                *reply = Some(Reply::Unavailable(message));
+            } else if !t.status.present {
                 t.status.absent += 1;
                 *reply = Some(Reply::Unavailable("not in the discovery answer".into()));
             } else if t.status.refused {
