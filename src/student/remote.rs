@@ -594,7 +594,7 @@ impl RemoteAdvisor {
         let todo: Vec<usize> = (0..self.teachers.len())
             .filter(|&i| {
                 let t = &self.teachers[i];
-                t.status.present && !t.status.verified && !t.status.refused && !t.down_until.is_some_and(|u| u > now)
+                t.status.present && !t.status.verified && !t.status.refused && t.down_until.is_none_or(|u| u <= now)
             })
             .collect();
         let mut unanswered = HashMap::new();
