@@ -74,7 +74,7 @@ struct HealthArgs {
 /// file, then the default.
 #[derive(Args, Default)]
 struct ServeArgs {
-    /// TOML file with any of the settings below (keys: domain, policy, listen, ledger, budget, tokens, tls_cert,
+    /// TOML file with any of the settings below (keys: domain, policy, listen, ledger, teacher_id, budget, tokens, tls_cert,
     /// tls_key, client_ca, metrics, max_message_bytes, max_batch, concurrency, max_streams_per_connection,
     /// request_timeout_secs, shutdown_grace_secs, stream_idle_timeout_secs, keepalive_secs, worker_threads, log).
     #[arg(long, env = "TEACHER_CONFIG", value_name = "FILE")]
@@ -88,9 +88,15 @@ struct ServeArgs {
     /// Address to listen on; port 0 picks a free port (the bound address is printed) [default: 127.0.0.1:50051].
     #[arg(long, env = "TEACHER_LISTEN", value_name = "ADDR")]
     listen: Option<SocketAddr>,
-    /// The budget ledger (a redb database file, created if missing). Required.
-    #[arg(long, env = "TEACHER_LEDGER", value_name = "PATH")]
+    /// The budget ledger: a redb database file (created if missing), or a PostgreSQL URL
+    /// (postgres://USER:PASSWORD@HOST:PORT/DB) shared by every replica of one logical teacher. Required.
+    #[arg(long, env = "TEACHER_LEDGER", value_name = "PATH|URL")]
     ledger: Option<PathBuf>,
+    /// The logical teacher's id, told by Describe: students count one vote per id and fail over between the
+    /// replicas that share it [default: for a redb file, an id kept in the file; for PostgreSQL, one derived from
+    /// the task and the policy].
+    #[arg(long, env = "TEACHER_TEACHER_ID", value_name = "ID")]
+    teacher_id: Option<String>,
     /// Each student's budget: a number of charged queries, or `states` for |S| [default: states].
     #[arg(long, env = "TEACHER_BUDGET", value_name = "N|states")]
     budget: Option<BudgetSpec>,
@@ -235,6 +241,11 @@ struct BenchArgs {
     /// --worker-threads of the teacher started by the benchmark.
     #[arg(long, default_value_t = 1)]
     server_threads: usize,
+    /// Also benchmark a teacher started on this PostgreSQL ledger (a postgres:// URL, or `local` for a
+    /// temporary server started by the benchmark with PostgreSQL's durable defaults), in the same run, and
+    /// print both teachers' charged throughput side by side. Not with --addr.
+    #[arg(long, value_name = "URL|local")]
+    postgres: Option<String>,
 }
 
 fn main() {
@@ -319,6 +330,10 @@ fn settings(args: ServeArgs) -> Result<Settings> {
         keepalive_timeout: d.keepalive_timeout,
     };
     config.ledger_options.init = args.init;
+    if let Some(id) = args.teacher_id {
+        policy_advice::teacher::ledger::postgres::check_teacher_id(&id).map_err(|e| anyhow!("--teacher-id: {e}"))?;
+        config.ledger_options.teacher_id = Some(id);
+    }
     config.ledger_options.budget_change = args.budget_change;
     Ok(Settings {
         config,
@@ -551,31 +566,50 @@ async fn describe(args: DescribeArgs) -> Result<()> {
     outln!("policy       {}", d.policy);
     outln!("budget       {} per student", d.default_budget);
     outln!("tokens       {}", if d.tokens_required { "required" } else { "not required" });
+    outln!("teacher id   {}", if d.teacher_id.is_empty() { "(none)" } else { &d.teacher_id });
     Ok(())
 }
 
 // ---------------------------------------------------------------------------------------------
 // bench
 
-/// Start a teacher process for `teacher bench`, its durable ledger in `dir`.
-async fn start_teacher(domain: &str, threads: usize, dir: &Path) -> Result<TeacherProcess> {
+/// Start a teacher process for `teacher bench` (in the process-managing runtime `rt`): on a redb
+/// ledger in `dir`, or on the PostgreSQL ledger `postgres` (under a teacher id of its own).
+fn start_teacher(
+    rt: &tokio::runtime::Runtime,
+    domain: &str,
+    threads: usize,
+    dir: &Path,
+    postgres: Option<&str>,
+) -> Result<TeacherProcess> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let exe = std::env::current_exe().context("locating the teacher binary")?;
     let launch = TeacherLaunch::new(exe)
         .args(["--domain", domain, "--listen", "127.0.0.1:0", "--log", "warn", "--worker-threads"])
-        .args([threads.to_string()])
-        .args([std::ffi::OsString::from("--ledger"), dir.join("bench.redb").into()]);
-    Ok(launch.spawn().await?)
+        .args([threads.to_string(), "--ledger".to_string()]);
+    let launch = match postgres {
+        Some(url) => launch.args([url.to_string(), "--teacher-id".into(), format!("bench-{}", std::process::id())]),
+        None => launch.args([dir.join("bench.redb")]),
+    };
+    Ok(rt.block_on(launch.spawn())?)
+}
+
+/// Stop a teacher started by [`start_teacher`] and remove its folder.
+fn stop_teacher(rt: &tokio::runtime::Runtime, mut teacher: TeacherProcess, dir: &Path) {
+    rt.block_on(teacher.process.terminate(Duration::from_secs(10)));
+    let _ = std::fs::remove_dir_all(dir);
 }
 
 fn bench_command(args: BenchArgs) -> Result<()> {
-    // The load generator runs on one thread, like a student daemon's network loop; the other
-    // core is left to the teacher.
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-    let dir = std::env::temp_dir().join(format!("teacher-bench-{}", std::process::id()));
-    let mut child = match &args.addr {
+    if args.addr.is_some() && args.postgres.is_some() {
+        bail!("--postgres starts its own teacher: not with --addr");
+    }
+    // Teacher processes are started and stopped on their own runtime.
+    let procs = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let dir = std::env::temp_dir().join(format!("teacher-bench-{}-redb", std::process::id()));
+    let child = match &args.addr {
         Some(_) => None,
-        None => Some(rt.block_on(start_teacher(&args.domain, args.server_threads, &dir))?),
+        None => Some(start_teacher(&procs, &args.domain, args.server_threads, &dir, None)?),
     };
     let addr = args.addr.clone().unwrap_or_else(|| child.as_ref().map(TeacherProcess::url).unwrap_or_default());
     let mut opts = BenchOptions::new(addr.clone());
@@ -585,17 +619,23 @@ fn bench_command(args: BenchArgs) -> Result<()> {
     opts.duration = args.seconds;
     opts.connections = args.connections;
     opts.stream_window = args.stream_window;
+    // The load generator runs on one thread, like a student daemon's network loop; the other
+    // core is left to the teacher. A runtime per run: dropping it closes the run's connections,
+    // so that its teacher stops at once.
+    let run = |opts: &BenchOptions| -> Result<bench::BenchReport> {
+        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+        Ok(rt.block_on(bench::run(opts))?)
+    };
     let load_before = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    let report = rt.block_on(bench::run(&opts));
-    if let Some(c) = child.as_mut() {
-        rt.block_on(c.process.terminate(Duration::from_secs(10)));
-        let _ = std::fs::remove_dir_all(&dir);
+    let report = run(&opts);
+    let started = child.is_some();
+    if let Some(c) = child {
+        stop_teacher(&procs, c, &dir);
     }
     let report = report?;
-    drop(rt);
     outln!(
         "teacher at {addr}{}",
-        if child.is_some() { " (started by the benchmark, durable ledger in a temp dir)" } else { "" }
+        if started { " (started by the benchmark, durable redb ledger in a temp dir)" } else { "" }
     );
     outln!(
         "machine: {} cores, {}",
@@ -612,5 +652,51 @@ fn bench_command(args: BenchArgs) -> Result<()> {
     );
     outln!("load average before the run: {}", load_before.split_whitespace().take(3).collect::<Vec<_>>().join(" "));
     out!("{report}");
-    Ok(())
+    let Some(pg) = &args.postgres else { return Ok(()) };
+
+    // The same benchmark on a PostgreSQL ledger, then both side by side.
+    let dir = std::env::temp_dir().join(format!("teacher-bench-{}-postgres", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (cluster, url, shown) = if pg == "local" {
+        let c = policy_advice::teacher::ledger::pg_cluster::LocalCluster::start(&dir, true)
+            .map_err(|e| anyhow!("starting a local PostgreSQL for the benchmark: {e}"))?;
+        let url = c.url();
+        (
+            Some(c),
+            url,
+            "a local PostgreSQL started by the benchmark (unix socket, fsync and synchronous_commit on)".to_string(),
+        )
+    } else {
+        (None, pg.clone(), policy_advice::teacher::ledger::postgres::redact(pg))
+    };
+    let result = (|| -> Result<()> {
+        let pg_child = start_teacher(&procs, &args.domain, args.server_threads, &dir, Some(&url))?;
+        let pg_addr = pg_child.url();
+        let mut pg_opts = opts.clone();
+        pg_opts.addr = pg_addr.clone();
+        let pg_report = run(&pg_opts);
+        stop_teacher(&procs, pg_child, &dir.join("teacher"));
+        let pg_report = pg_report?;
+        outln!();
+        outln!("teacher at {pg_addr} on a PostgreSQL ledger: {shown}");
+        out!("{pg_report}");
+        outln!();
+        outln!("charged throughput, redb vs PostgreSQL ledger (same run, same machine, queries/s):");
+        outln!("  {:<18} {:>7} {:>10} {:>11} {:>15}", "mode", "clients", "redb", "postgres", "postgres/redb");
+        for t in report.throughput.iter().filter(|t| t.charged) {
+            let Some(p) = pg_report.throughput.iter().find(|p| p.charged && p.mode == t.mode && p.clients == t.clients)
+            else {
+                continue;
+            };
+            let mode = match t.mode {
+                bench::Mode::Unary => "unary Advise".to_string(),
+                bench::Mode::Stream { window } => format!("AdviseStream w={window}"),
+            };
+            outln!("  {mode:<18} {:>7} {:>10.0} {:>11.0} {:>15.2}", t.clients, t.qps(), p.qps(), p.qps() / t.qps());
+        }
+        Ok(())
+    })();
+    drop(cluster);
+    let _ = std::fs::remove_dir_all(&dir);
+    result
 }
