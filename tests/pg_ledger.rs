@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{ask, fingerprint, postgres, spawn_teacher, start, wait_health};
+use common::{ask, client_of, fingerprint, postgres, spawn_teacher, start, wait_health};
 use policy_advice::learn::advisor::Reply;
 use policy_advice::teacher::ledger::{Ledger, LedgerError, LedgerMeta, LedgerOptions};
 use policy_advice::task::policies::PolicyKind;
@@ -146,7 +146,7 @@ async fn a_killed_replica_fails_over_without_losing_a_vote() {
     let other = spawn_teacher(&["--domain", DOMAIN, "--ledger", redb.to_str().unwrap(), "--budget", "100"], &[]).await;
     let mut ids = Vec::new();
     for b in replicas.iter().chain([&other]) {
-        ids.push(b.client().await.describe(DescribeRequest {}).await.unwrap().into_inner().teacher_id);
+        ids.push(client_of(&b.url(), None).await.describe(DescribeRequest {}).await.unwrap().into_inner().teacher_id);
     }
     assert!(ids[0].starts_with("pg-") && ids[0] == ids[1] && ids[1] == ids[2], "{ids:?}");
     assert!(ids[3].starts_with("redb-"), "{ids:?}");
@@ -181,8 +181,8 @@ async fn a_killed_replica_fails_over_without_losing_a_vote() {
         last = slot;
     }
     // SIGKILL the replica that answered last (the one asked first next round).
-    replicas[last].signal(libc::SIGKILL);
-    let _ = replicas[last].child.wait().await;
+    replicas[last].process.signal(libc::SIGKILL);
+    let _ = replicas[last].process.wait().await;
     for state in 0..20 {
         let replies = advisor.ask_round(state).await;
         let (slot, action) = vote(&replies, state, Some(state >= 10));
@@ -199,7 +199,7 @@ async fn a_killed_replica_fails_over_without_losing_a_vote() {
     assert_eq!(status.iter().map(|s| s.answers).sum::<u64>(), 60, "30 rounds, two votes each: {status:?}");
     // The replicas' shared ledger holds exactly the 20 charges.
     let alive = (0..3).find(|&i| i != last).unwrap();
-    let b = replicas[alive].client().await.budget(BudgetRequest { student_id: "failover".into() }).await.unwrap();
+    let b = client_of(&replicas[alive].url(), None).await.budget(BudgetRequest { student_id: "failover".into() }).await.unwrap();
     assert_eq!(b.into_inner().spent, 20);
     drop(advisor);
 }
