@@ -42,6 +42,12 @@ pub trait Advisor: Send {
     fn labels(&self) -> Vec<String> {
         (0..self.n_teachers()).map(|i| format!("teacher-{i}")).collect()
     }
+
+    /// The gain each teacher declares for its own policy (task reward units; `Describe`'s
+    /// `policy_gain`), in configuration order; `None` for a teacher that declares none.
+    fn declared_gains(&self) -> Vec<Option<f64>> {
+        vec![None; self.n_teachers()]
+    }
 }
 
 /// An advisor with no teachers (REGAL.C alone).
@@ -126,17 +132,27 @@ impl LocalTeacher {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct LocalAdvisor {
     teachers: Vec<LocalTeacher>,
+    /// Declared gains (see [`LocalAdvisor::with_gains`]); empty: none declared.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    gains: Vec<Option<f64>>,
 }
 
 impl LocalAdvisor {
     /// Teachers following `policies`, each with `budget` units.
     pub fn new(policies: &[Policy], budget: u64) -> Self {
-        LocalAdvisor { teachers: policies.iter().map(|p| LocalTeacher::new(p, budget)).collect() }
+        LocalAdvisor { teachers: policies.iter().map(|p| LocalTeacher::new(p, budget)).collect(), gains: Vec::new() }
     }
 
     /// Teachers with individual budgets.
     pub fn from_teachers(teachers: Vec<LocalTeacher>) -> Self {
-        LocalAdvisor { teachers }
+        LocalAdvisor { teachers, gains: Vec::new() }
+    }
+
+    /// The same teachers declaring `gains` (one per teacher, configuration order), as a teacher
+    /// server does in `Describe`; see [`crate::policies::declared_gain`].
+    pub fn with_gains(mut self, gains: Vec<Option<f64>>) -> Self {
+        self.gains = gains;
+        self
     }
 
     /// The teachers, in configuration order.
@@ -161,6 +177,10 @@ impl Advisor for LocalAdvisor {
 
     fn labels(&self) -> Vec<String> {
         self.teachers.iter().map(|t| t.label.clone()).collect()
+    }
+
+    fn declared_gains(&self) -> Vec<Option<f64>> {
+        (0..self.teachers.len()).map(|i| self.gains.get(i).copied().flatten()).collect()
     }
 }
 

@@ -167,6 +167,10 @@ pub struct TeacherCounters {
     pub unavailable: u64,
     /// Replies naming an action not available in the state (ignored).
     pub invalid: u64,
+    /// Votes equal to the voted advice (conservative advice combines the declared gains of the
+    /// teachers that mostly agree with the vote; checkpoints without the field count 0).
+    #[serde(default)]
+    pub agreed: u64,
 }
 
 /// Result of the offline construction (Algorithm 2).
@@ -316,7 +320,12 @@ impl GrandTeacher {
         }
         self.entries[state] = if votes.len() >= self.config.quorum {
             match majority_vote(&votes, &self.config.tie, &mut self.rng) {
-                Some(a) => Entry::Advice(a),
+                Some(a) => {
+                    for &(i, b) in &votes {
+                        self.counters[i].agreed += (a == b) as u64;
+                    }
+                    Entry::Advice(a)
+                }
                 None => Entry::NoAdvice,
             }
         } else if retry {
@@ -393,6 +402,11 @@ impl GrandTeacher {
     /// Votes cast per teacher.
     pub fn votes(&self) -> Vec<u64> {
         self.counters.iter().map(|c| c.votes).collect()
+    }
+
+    /// Votes per teacher that equalled the voted advice.
+    pub fn agreed(&self) -> Vec<u64> {
+        self.counters.iter().map(|c| c.agreed).collect()
     }
 }
 

@@ -29,6 +29,7 @@
 pub mod advisor;
 pub mod baselines;
 pub mod cli_config;
+pub mod conservative;
 pub mod demo;
 pub mod domains;
 pub mod evaluation;

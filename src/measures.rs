@@ -51,6 +51,20 @@ pub struct IterationRecord {
     /// Reward of every step (only when the run records them).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub step_rewards: Vec<f64>,
+    /// Conservative advice ([`crate::conservative`]): the baseline gain used in this iteration
+    /// (task units; `None` when no teacher declared one) and the steps on which the rule made
+    /// the student follow the teacher. Absent when the run is not conservative.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub conservative: Option<ConservativeRecord>,
+}
+
+/// What the conservative rule did in one iteration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ConservativeRecord {
+    /// The baseline's gain g_b in the task's units (`None`: no teacher declared one).
+    pub baseline_gain: Option<f64>,
+    /// Steps on which the rule forced the grand teacher's action.
+    pub forced_steps: u64,
 }
 
 impl IterationRecord {
@@ -107,6 +121,7 @@ impl Tally {
             plans: 0,
             plan: None,
             step_rewards: self.step_rewards.unwrap_or_default(),
+            conservative: None,
         }
     }
 }

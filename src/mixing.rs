@@ -33,9 +33,10 @@
 //! at iteration boundaries and a resumed run reproduces the uninterrupted one exactly.
 
 use crate::advisor::Advisor;
+use crate::conservative::Conservative;
 use crate::grand_teacher::{GrandTeacher, GrandTeacherConfig, GrandTeacherError, OfflineReport};
 use crate::mdp::Mdp;
-use crate::measures::{IterationRecord, Tally};
+use crate::measures::{ConservativeRecord, IterationRecord, Tally};
 use crate::regal::{EpisodeRule, RegalConfig, RegalError, RegalLearner, TieBreak};
 use crate::seeding;
 use rand::Rng;
@@ -300,6 +301,10 @@ pub struct MixingConfig {
     pub replan: Replan,
     /// Keep every step's reward in the records.
     pub record_step_rewards: bool,
+    /// Conservative advice at level alpha ([`crate::conservative`]; not the paper's). Checkpoints
+    /// without the field were not conservative.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub conservative: Option<f64>,
 }
 
 impl Default for MixingConfig {
@@ -315,6 +320,7 @@ impl Default for MixingConfig {
             construction: Construction::Online,
             replan: Replan::Iteration,
             record_step_rewards: false,
+            conservative: None,
         }
     }
 }
@@ -332,6 +338,10 @@ impl MixingConfig {
             return Err(GrandTeacherError::ZeroQuorum.into());
         }
         self.regal.validate()?;
+        if let Some(a) = self.conservative {
+            crate::conservative::check_alpha(a)
+                .map_err(|e| MixingError::Invalid { field: "conservative", message: e.to_string() })?;
+        }
         Ok(())
     }
 }
@@ -355,6 +365,9 @@ pub struct MixingState {
     cumulative_reward: f64,
     offline: Option<OfflineReport>,
     records: Vec<IterationRecord>,
+    /// The conservative rule's totals (when the run is conservative).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    conservative: Option<Conservative>,
 }
 
 impl MixingState {
@@ -365,6 +378,11 @@ impl MixingState {
         self.episodes.check(self.learner.counts())?;
         if let Some(g) = &self.grand {
             g.check(mdp)?;
+        }
+        match (&self.conservative, self.config.conservative) {
+            (None, None) => {}
+            (Some(c), Some(a)) if c.alpha == a => c.check(self.cumulative_steps)?,
+            _ => return Err("the conservative rule's state does not match its setting".into()),
         }
         if self.state >= mdp.n_states() {
             return Err(format!("the current state {} is not a state of the task", self.state));
@@ -418,6 +436,16 @@ impl MixingRun {
         config.validate()?;
         let learner = RegalLearner::new(&mdp, config.regal.clone())?;
         let episodes = EpisodeRule::new(learner.counts());
+        let conservative = match config.conservative {
+            Some(alpha) => {
+                let (lo, hi) = crate::regal::reward_bounds(&mdp);
+                Some(
+                    Conservative::new(alpha, (lo, hi - lo))
+                        .map_err(|e| MixingError::Invalid { field: "conservative", message: e.to_string() })?,
+                )
+            }
+            None => None,
+        };
         let st = MixingState {
             fingerprint: mdp.fingerprint().to_string(),
             config,
@@ -432,6 +460,7 @@ impl MixingRun {
             cumulative_reward: 0.0,
             offline: None,
             records: Vec::new(),
+            conservative,
         };
         Ok(MixingRun { mdp, st })
     }
@@ -541,15 +570,22 @@ impl MixingRun {
             MixMode::PerStep => false,
         };
         let mut tally = Tally::new(i, beta, st.config.record_step_rewards);
+        // Conservative advice: the baseline's gain for this iteration, rescaled.
+        let declared = if st.conservative.is_some() { advisor.declared_gains() } else { Vec::new() };
+        let baseline = crate::conservative::baseline_gain(&declared, &grand.votes(), &grand.agreed());
+        let g_b = st.conservative.as_ref().and_then(|c| baseline.map(|g| c.rescale_gain(g)));
+        let forced_before = st.conservative.as_ref().map_or(0, Conservative::forced);
         let mut s = st.state;
         for t in 0..st.config.steps {
-            let advice = if beta > 0.0 { grand.consult(mdp, s, advisor) } else { None };
+            // The rule forbids the student's own policy on this step: follow the grand teacher.
+            let held = n_teachers > 0 && st.conservative.as_ref().is_some_and(|c| !c.own_allowed(g_b));
+            let advice = if beta > 0.0 || held { grand.consult(mdp, s, advisor) } else { None };
             let follow = match st.config.mix {
                 MixMode::PerStep => coin(&mut st.rng, beta),
                 MixMode::PerIteration => follow_iteration,
             };
             let advised_pair = advice.or_else(|| grand.advice(s)).and_then(|a| mdp.pair_of(s, a));
-            let (pair, advised) = match advised_pair.filter(|_| follow) {
+            let (pair, advised) = match advised_pair.filter(|_| follow || held) {
                 Some(p) => (p, true),
                 None => {
                     let tie = advised_pair.filter(|_| advice_ties);
@@ -559,6 +595,9 @@ impl MixingRun {
             let (next, reward) = mdp.sample(pair, &mut st.rng);
             st.learner.observe(pair, next, reward);
             tally.step(reward, advised);
+            if let Some(c) = &mut st.conservative {
+                c.record(reward, advised && !follow);
+            }
             s = next;
             // On the iteration's last step the boundary replans anyway: no second plan.
             if episodes && t + 1 < st.config.steps && st.episodes.should_end(st.learner.counts(), pair) {
@@ -578,6 +617,10 @@ impl MixingRun {
         rec.advised_states = grand.advised_states();
         rec.plans = plans;
         rec.plan = st.learner.last_plan().cloned();
+        rec.conservative = st
+            .conservative
+            .as_ref()
+            .map(|c| ConservativeRecord { baseline_gain: baseline, forced_steps: c.forced() - forced_before });
         st.completed = i;
         st.records.push(rec.clone());
         Ok(rec)

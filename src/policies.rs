@@ -110,6 +110,15 @@ pub struct Policy {
     pub actions: Vec<usize>,
 }
 
+/// The gain a teacher declares for its own policy (`Describe.policy_gain`): the exact gain of
+/// `policy` on `m` by the solver, the smallest over starting states (the gain it can promise from
+/// wherever the student hands over). `None` if the policy cannot be evaluated.
+pub fn declared_gain(m: &Mdp, policy: &Policy) -> Option<f64> {
+    let g = crate::solver::evaluate_deterministic(m, &policy.actions).ok()?;
+    let min = g.per_state.iter().copied().fold(f64::INFINITY, f64::min);
+    min.is_finite().then_some(min)
+}
+
 fn random_action<R: Rng>(m: &Mdp, s: usize, rng: &mut R) -> usize {
     let k = m.n_actions_in(s);
     m.pair_action(m.pairs(s).start + rng.random_range(0..k))

@@ -90,6 +90,8 @@ pub struct Figure1Options {
     pub ties: Vec<TieBreak>,
     /// The student's own learner (`regal`, `rmax:<m>`), for the mixing loop and REGAL.C alone.
     pub learner: String,
+    /// Conservative advice at this level for the mixing loop's settings.
+    pub conservative: Option<f64>,
     /// Transport of the mixing loop's teachers.
     pub transport: Transport,
     /// Trials per setting.
@@ -119,6 +121,7 @@ impl Default for Figure1Options {
             groups: GROUPS.iter().map(|s| s.to_string()).collect(),
             ties: vec![TieBreak::Advice, TieBreak::LeastTried],
             learner: "regal".into(),
+            conservative: None,
             transport: Transport::Local,
             trials: 10,
             seed: 0,
@@ -218,6 +221,9 @@ pub struct Figure1Args {
     /// The student's own learner: regal or rmax:<m> (see `experiment run --help`).
     #[arg(long, default_value = "regal")]
     pub learner: String,
+    /// Conservative advice at level alpha for the mixing loop (see `experiment run --help`).
+    #[arg(long)]
+    pub conservative: Option<f64>,
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,
@@ -231,6 +237,7 @@ impl Figure1Args {
             groups: self.groups.clone(),
             ties: self.ties.clone(),
             learner: self.learner.clone(),
+            conservative: self.conservative,
             transport: self.transport,
             trials: self.trials,
             seed: self.seed,
@@ -279,11 +286,14 @@ pub fn run(o: &Figure1Options) -> Result<Figure1, EvalError> {
             let mut a = paper_args(d, &st.method, &st.group, o.trials, o.seed);
             a.learner.ties = st.ties;
             a.learner.learner = o.learner.clone();
+            a.learner.conservative = super::conservative_for(&st.method, o.conservative);
             a.learner.iterations = iterations;
             a.learner.steps = steps;
             a.jobs = o.jobs;
             row.push(Experiment::from_args(&a)?);
-            used.get_or_insert(a);
+            if a.learner.conservative.is_some() || used.is_none() {
+                used = Some(a);
+            }
         }
         experiments.push((d.clone(), row));
     }
@@ -553,6 +563,9 @@ fn write_outputs(o: &Figure1Options, fig: &mut Figure1, iterations: usize, steps
     if o.learner != "regal" {
         // "REGAL.C" and "ours" then stand for this learner alone and in the mixing loop.
         what.push_str(&format!(", learner {}", o.learner));
+    }
+    if let Some(alpha) = o.conservative {
+        what.push_str(&format!(", conservative {alpha}"));
     }
     for (stem, text) in [("average_reward", &avg_csv), ("regret", &reg_csv), ("summary", &sum_csv)] {
         let path = o.out.join(format!("{stem}.csv"));

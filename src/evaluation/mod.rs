@@ -107,6 +107,10 @@ pub struct TrialOptions {
     /// The student's own learner: regal or rmax:<m> (see `experiment run --help`).
     #[arg(long, default_value = "regal")]
     pub learner: String,
+    /// Conservative advice at level alpha for the mixing loop (see `experiment run --help`).
+    #[arg(long)]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub conservative: Option<f64>,
 }
 
 impl TrialOptions {
@@ -136,6 +140,7 @@ impl TrialOptions {
         a.learner.steps = self.steps;
         a.learner.ties = self.ties;
         a.learner.learner = self.learner.clone();
+        a.learner.conservative = conservative_for(method, self.conservative);
         a.jobs = self.jobs;
         Ok(Experiment::from_args(&a)?)
     }
@@ -149,6 +154,12 @@ impl TrialOptions {
     pub fn seeds(&self) -> serde_json::Value {
         manifest::trial_seeds(self.seed, self.trials.max(self.rollouts))
     }
+}
+
+/// The conservative level of a setting: `alpha` for the methods that follow a grand teacher
+/// (ours, reuse:<psi>), none for the others.
+pub fn conservative_for(method: &str, alpha: Option<f64>) -> Option<f64> {
+    alpha.filter(|_| method == "ours" || method.starts_with("reuse:"))
 }
 
 /// `object` (a JSON object) with the fields of `extra` added: how a manifest's `config` gets

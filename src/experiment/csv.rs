@@ -6,7 +6,7 @@
 //! `budget_spent` lists the units spent so far per teacher, separated by `;`, in configuration
 //! order (empty when the method has no teachers); `ties` is the tie rule of the method's REGAL.C
 //! (`advice` or `least-tried`; empty for methods without one) and `learner` the method's own
-//! learner (`regal`, `rmax:<m>`; empty for methods that do not learn). Floats are written in Rust's shortest
+//! learner (`regal`, `rmax:<m>`, with `+conservative:<alpha>` for a conservative mixing loop; empty for methods that do not learn). Floats are written in Rust's shortest
 //! round-trip form, so equal runs give byte-identical files. Fields containing a comma or a quote
 //! are quoted (RFC 4180).
 
@@ -55,7 +55,7 @@ pub fn to_csv(exp: &Experiment, curves: &[Vec<IterationRecord>]) -> String {
     let (domain, method, teachers) =
         (field(exp.mdp.name()), field(&exp.method.to_string()), field(exp.teachers_label()));
     let ties = exp.tie_rule().map(|t| t.to_string()).unwrap_or_default();
-    let learner = exp.learner().map(|l| l.to_string()).unwrap_or_default();
+    let learner = exp.learner_label().unwrap_or_default();
     for (trial, curve) in curves.iter().enumerate() {
         for r in curve {
             let spent: Vec<String> = r.budget_spent.iter().map(u64::to_string).collect();

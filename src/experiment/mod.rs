@@ -132,6 +132,13 @@ pub struct LearnerArgs {
     /// the advising baselines.
     #[arg(long, default_value = "regal")]
     pub learner: String,
+    /// Conservative advice at level alpha in (0, 1] (not the paper's; the mixing loop only): the
+    /// student plays its own policy on a step only while its realised reward, plus 0 for the
+    /// step, stays at or above (1 - alpha) times the grand teacher's declared gain times t
+    /// (rewards rescaled to [0, 1]); otherwise it follows the grand teacher. Off by default.
+    #[arg(long)]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub conservative: Option<f64>,
 }
 
 /// The options of `experiment run` (clap derives the command line from them).
@@ -330,7 +337,14 @@ impl Experiment {
             construction,
             replan: args.learner.replan.parse()?,
             record_step_rewards: false,
+            conservative: args.learner.conservative,
         };
+        if args.learner.conservative.is_some() && !matches!(method, Method::Ours | Method::Reuse(_)) {
+            return Err(invalid(
+                "conservative",
+                format!("method {method} follows no grand teacher (only ours and reuse:<psi> do)"),
+            ));
+        }
         mixing.validate()?;
         let mdp = Arc::new(domains::load(&args.domain)?);
         let budget = match args.budget.as_str() {
@@ -368,6 +382,27 @@ impl Experiment {
     /// The method's own learner (`regal`, `rmax:<m>`), none for methods that do not learn.
     pub fn learner(&self) -> Option<Optimism> {
         self.tie_rule().map(|_| self.mixing.regal.optimism)
+    }
+
+    /// The learner column of the CSV: the method's own learner, with `+conservative:<alpha>`
+    /// when the mixing loop is conservative; none for methods that do not learn.
+    pub fn learner_label(&self) -> Option<String> {
+        let l = self.learner()?.to_string();
+        Some(match self.mixing.conservative {
+            Some(a) if matches!(self.method, Method::Ours | Method::Reuse(_)) => format!("{l}+conservative:{a}"),
+            _ => l,
+        })
+    }
+
+    /// The advisor of a trial: `policies` with `budget` units each, declaring their exact gains
+    /// when the run is conservative (as teacher servers do in `Describe`).
+    pub fn local_advisor(&self, policies: &[crate::policies::Policy], budget: u64) -> LocalAdvisor {
+        let advisor = LocalAdvisor::new(policies, budget);
+        if self.mixing.conservative.is_some() {
+            advisor.with_gains(policies.iter().map(|p| crate::policies::declared_gain(&self.mdp, p)).collect())
+        } else {
+            advisor
+        }
     }
 
     /// lambda*, the optimal gain.
@@ -411,7 +446,7 @@ impl Experiment {
                     _ => self.mixing.clone(),
                 };
                 let mut run = MixingRun::new(mdp, config, seed)?;
-                let mut advisor = LocalAdvisor::new(&policies, self.budget);
+                let mut advisor = self.local_advisor(&policies, self.budget);
                 records.extend(run.run_to_end(&mut advisor)?.iter().cloned());
             }
             Method::Regal => drain(&mut RegalRun::new(mdp, regal, self.horizon(), seed)?),

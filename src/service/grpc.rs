@@ -251,6 +251,7 @@ impl Inner {
             default_budget: i.budget,
             action_names: i.action_names.clone(),
             tokens_required: self.tokens.is_some(),
+            policy_gain: i.policy_gain,
         })
     }
 

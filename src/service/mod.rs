@@ -214,6 +214,8 @@ pub struct TaskInfo {
     pub policy: String,
     /// Every student's budget.
     pub budget: u64,
+    /// The policy's exact gain (smallest over starting states), declared in `Describe`.
+    pub policy_gain: Option<f64>,
 }
 
 /// The state shared by every request of one teacher.
@@ -254,6 +256,7 @@ impl Teacher {
             action_names: mdp.action_names().to_vec(),
             policy: policy.kind.clone(),
             budget,
+            policy_gain: crate::policies::declared_gain(&mdp, &policy),
         };
         if let Some(tls) = &config.tls {
             // Fail at startup, not at the first handshake.

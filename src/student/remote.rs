@@ -244,6 +244,9 @@ pub struct TeacherStatus {
     pub addr: String,
     /// Its policy kind, once it has described itself.
     pub policy: Option<String>,
+    /// The gain it declares for its policy (`Describe.policy_gain`), once it has described itself.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub policy_gain: Option<f64>,
     /// Whether its fingerprint has been checked.
     pub verified: bool,
     /// Whether its last contact succeeded (a teacher that refused the student is not alive).
@@ -271,6 +274,9 @@ pub struct TeacherStatus {
     /// Last error seen, if any.
     pub last_error: Option<String>,
 }
+
+/// What `Describe` told about a teacher: its policy kind and its declared gain.
+type Described = (String, Option<f64>);
 
 struct Teacher {
     client: Option<Client>,
@@ -425,9 +431,10 @@ impl RemoteAdvisor {
         for (&i, r) in todo.iter().zip(results) {
             let t = &mut self.teachers[i];
             match r {
-                Ok((client, policy)) => {
+                Ok((client, (policy, gain))) => {
                     t.client = Some(client);
                     t.status.policy = Some(policy);
+                    t.status.policy_gain = gain;
                     t.status.verified = true;
                     t.status.alive = true;
                 }
@@ -527,7 +534,7 @@ impl RemoteAdvisor {
     }
 
     /// Connect to teacher `i` and check its fingerprint.
-    fn describe(&self, i: usize) -> impl std::future::Future<Output = Result<(Client, String), DescribeFailure>> {
+    fn describe(&self, i: usize) -> impl std::future::Future<Output = Result<(Client, Described), DescribeFailure>> {
         let addr = self.teachers[i].status.addr.clone();
         let existing = self.teachers[i].client.clone();
         let mut tls = self.options.tls.clone();
@@ -575,7 +582,7 @@ impl RemoteAdvisor {
                         message: "the teacher requires a bearer token (--token)".into(),
                     }));
                 }
-                Ok((client, d.policy))
+                Ok((client, (d.policy, d.policy_gain)))
             };
             match tokio::time::timeout(timeout, attempt).await {
                 Ok(r) => r,
@@ -609,7 +616,7 @@ impl RemoteAdvisor {
         i: usize,
         state: usize,
         failed: Arc<std::sync::Mutex<Option<String>>>,
-    ) -> impl std::future::Future<Output = (usize, Option<(Client, String)>, Outcome)> {
+    ) -> impl std::future::Future<Output = (usize, Option<(Client, Described)>, Outcome)> {
         let needs_describe = !self.teachers[i].status.verified;
         let describe = needs_describe.then(|| self.describe(i));
         let client = self.teachers[i].client.clone();
@@ -685,10 +692,11 @@ impl RemoteAdvisor {
         while outstanding > 0 {
             let next = tokio::time::timeout_at(deadline, pending.next()).await;
             let Ok(Some((i, described, outcome))) = next else { break };
-            if let Some((client, policy)) = described {
+            if let Some((client, (policy, gain))) = described {
                 let t = &mut self.teachers[i];
                 t.client = Some(client);
                 t.status.policy = Some(policy);
+                t.status.policy_gain = gain;
                 t.status.verified = true;
             }
             outstanding -= 1;
@@ -857,6 +865,10 @@ impl Advisor for RemoteAdvisor {
 
     fn labels(&self) -> Vec<String> {
         self.teachers.iter().map(|t| t.status.addr.clone()).collect()
+    }
+
+    fn declared_gains(&self) -> Vec<Option<f64>> {
+        self.teachers.iter().map(|t| t.status.policy_gain).collect()
     }
 }
 

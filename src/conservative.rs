@@ -1,0 +1,189 @@
+//! Conservative advice (beyond the paper; issue 11): CUCRL's budget rule (Garcelon, Ghavamzadeh,
+//! Lazaric & Pirotta, "Conservative Exploration in Reinforcement Learning", AISTATS 2020)
+//! adapted to the mixing loop, with the grand teacher as the baseline policy.
+//!
+//! * **Units.** Rewards are rescaled to [0, 1] by the task's reward range (the planner's
+//!   [`crate::regal::reward_bounds`]); `R_t` is the student's realised cumulative reward in these
+//!   units after t steps and `g_b` the baseline's gain.
+//! * **The rule.** Before each step the student may play its own (optimistic) policy only if a
+//!   lower bound on its cumulative reward after the step stays at or above the conservative
+//!   line: `R_t + 0 >= (1 - alpha) g_b (t + 1)`. The past is known exactly (the student saw its
+//!   rewards); the step's own reward is bounded below by 0, the smallest rescaled reward, which
+//!   holds with probability 1. Otherwise the step follows the grand teacher's advice (asking the
+//!   teachers if the state is not settled yet). This is CUCRL's episode check with episodes of one
+//!   step and the trivial lower bound, so the constraint cannot be violated on the student's own
+//!   steps; on the teacher's steps the realised reward follows the baseline's gain up to the
+//!   bias span of the baseline after a switch plus the martingale noise — the slack the guarantee
+//!   test allows (tests/conservative.rs).
+//! * **The baseline's gain** comes from what the student can know: each teacher may declare the
+//!   gain of its own policy (`Describe.policy_gain`, exact by the solver, the smallest gain over
+//!   starting states), and [`baseline_gain`] combines the declarations conservatively for the
+//!   vote: the *smallest* gain among the teachers that agreed with the grand teacher's vote in at
+//!   least half of their votes (all declaring teachers before any vote). A smaller g_b makes the
+//!   constraint weaker, never stronger, so a teacher that overstates its gain can only hurt when
+//!   every majority teacher overstates; with no declaration the student is not conservative.
+//!   With bad teachers g_b is their (low) gain: the constraint rarely binds and the student
+//!   escapes exactly as without it.
+//! * The student's own pessimistic evaluation of the advice policy (its lower confidence model)
+//!   is not used: with REGAL.C's paper radius it is the smallest reward for most of any run here,
+//!   which would switch the rule off (docs/learning.md §8).
+
+use serde::{Deserialize, Serialize};
+
+/// The conservative rule's settings and its running totals (part of a mixing checkpoint).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Conservative {
+    /// The allowed fraction alpha of the baseline's reward that the student may lose, in (0, 1].
+    pub alpha: f64,
+    /// The lowest reward and the width of the reward range (rescaling).
+    lo: f64,
+    width: f64,
+    /// Realised cumulative reward, rescaled.
+    reward: f64,
+    /// Steps so far.
+    steps: u64,
+    /// Steps on which the rule made the student follow the teacher.
+    forced: u64,
+}
+
+/// Errors in the conservative rule's settings.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("conservative: alpha {0} is not in (0, 1]")]
+pub struct ConservativeError(pub f64);
+
+impl Conservative {
+    /// A rule with level `alpha` for a task whose rewards lie in `[lo, lo + width]`.
+    pub fn new(alpha: f64, (lo, width): (f64, f64)) -> Result<Self, ConservativeError> {
+        check_alpha(alpha)?;
+        let width = if width > 0.0 { width } else { 1.0 };
+        Ok(Conservative { alpha, lo, width, reward: 0.0, steps: 0, forced: 0 })
+    }
+
+    /// A task reward in rescaled units.
+    #[inline]
+    pub fn rescale(&self, reward: f64) -> f64 {
+        (reward - self.lo) / self.width
+    }
+
+    /// A gain in the task's units, rescaled and clamped to [0, 1].
+    pub fn rescale_gain(&self, gain: f64) -> f64 {
+        self.rescale(gain).clamp(0.0, 1.0)
+    }
+
+    /// Whether the student may play its own policy on the next step against a baseline of
+    /// rescaled gain `g_b` (always, without a baseline).
+    #[inline]
+    pub fn own_allowed(&self, g_b: Option<f64>) -> bool {
+        match g_b {
+            None => true,
+            Some(g) => self.reward >= (1.0 - self.alpha) * g * (self.steps + 1) as f64,
+        }
+    }
+
+    /// Record a step's task reward; `forced`: the rule made the student follow the teacher.
+    #[inline]
+    pub fn record(&mut self, reward: f64, forced: bool) {
+        self.reward += self.rescale(reward);
+        self.steps += 1;
+        self.forced += forced as u64;
+    }
+
+    /// Rescaled cumulative reward so far.
+    pub fn reward(&self) -> f64 {
+        self.reward
+    }
+
+    /// Steps on which the rule forced the teacher's action.
+    pub fn forced(&self) -> u64 {
+        self.forced
+    }
+
+    /// Whether the totals fit a run of `steps` steps (for checkpoints).
+    pub fn check(&self, steps: u64) -> Result<(), String> {
+        check_alpha(self.alpha).map_err(|e| e.to_string())?;
+        if self.steps != steps || self.forced > steps || !self.reward.is_finite() || !(self.width > 0.0) {
+            return Err(format!("the conservative totals ({} steps) do not fit the run ({steps} steps)", self.steps));
+        }
+        Ok(())
+    }
+}
+
+/// Refuse an alpha outside (0, 1].
+pub fn check_alpha(alpha: f64) -> Result<(), ConservativeError> {
+    if alpha > 0.0 && alpha <= 1.0 {
+        Ok(())
+    } else {
+        Err(ConservativeError(alpha))
+    }
+}
+
+/// The grand teacher's gain for the rule, in task units: the smallest gain declared by a teacher
+/// that agreed with the vote in at least half of its votes (`agreed[i] * 2 >= votes[i] > 0`);
+/// before any vote, the smallest declared gain. `None` when no teacher declares one.
+pub fn baseline_gain(declared: &[Option<f64>], votes: &[u64], agreed: &[u64]) -> Option<f64> {
+    let min = |it: &mut dyn Iterator<Item = f64>| it.fold(None, |m: Option<f64>, g| Some(m.map_or(g, |m| m.min(g))));
+    let majority = min(&mut declared.iter().enumerate().filter_map(|(i, g)| {
+        let (v, a) = (votes.get(i).copied().unwrap_or(0), agreed.get(i).copied().unwrap_or(0));
+        g.filter(|g| g.is_finite() && v > 0 && a * 2 >= v)
+    }));
+    majority.or_else(|| min(&mut declared.iter().filter_map(|g| g.filter(|g| g.is_finite()))))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn alpha_must_be_a_fraction() {
+        for a in [0.0, -0.1, 1.5, f64::NAN] {
+            assert!(Conservative::new(a, (0.0, 1.0)).is_err(), "{a}");
+        }
+        assert_eq!(ConservativeError(2.0).to_string(), "conservative: alpha 2 is not in (0, 1]");
+        assert!(Conservative::new(1.0, (0.0, 1.0)).is_ok());
+    }
+
+    #[test]
+    fn the_budget_by_hand() {
+        // Rewards in [-1, 0] (the lock): rescaled r + 1. Baseline gain 0 (task) = 1 rescaled.
+        let mut c = Conservative::new(0.25, (-1.0, 1.0)).unwrap();
+        let g = Some(c.rescale_gain(0.0));
+        assert_eq!(g, Some(1.0));
+        // t = 0: R = 0 >= 0.75 * 1? No: the first step follows the teacher.
+        assert!(!c.own_allowed(g));
+        // Four teacher steps of reward 0 (rescaled 1): R = 4 >= 0.75 * 5 = 3.75: own allowed.
+        for _ in 0..4 {
+            c.record(0.0, true);
+        }
+        assert!(c.own_allowed(g));
+        // An own step paying -1 (rescaled 0): R = 4 < 0.75 * 6 = 4.5: the teacher again.
+        c.record(-1.0, false);
+        assert!(!c.own_allowed(g));
+        // Two teacher steps: R = 6 >= 0.75 * 8 = 6: own allowed (the bound may be met exactly).
+        c.record(0.0, true);
+        assert!(!c.own_allowed(g));
+        c.record(0.0, true);
+        assert!(c.own_allowed(g));
+        assert_eq!((c.reward(), c.forced()), (6.0, 6));
+        // No baseline: always own; a worthless baseline (gain = the lowest reward): always own.
+        assert!(c.own_allowed(None));
+        let fresh = Conservative::new(0.1, (-1.0, 1.0)).unwrap();
+        assert!(fresh.own_allowed(Some(fresh.rescale_gain(-1.0))));
+        assert_eq!(fresh.rescale_gain(3.0), 1.0, "clamped");
+        assert!(c.check(7).is_ok() && c.check(8).is_err());
+    }
+
+    #[test]
+    fn gains_combine_conservatively_for_the_vote() {
+        // Before any vote: the smallest declaration; undeclared teachers do not count.
+        assert_eq!(baseline_gain(&[Some(0.0), Some(-0.5), None], &[0, 0, 0], &[0, 0, 0]), Some(-0.5));
+        // Teachers 0 and 1 agree with the vote, teacher 2 (lower gain) mostly does not.
+        let declared = [Some(-0.2), Some(-0.1), Some(-1.0)];
+        assert_eq!(baseline_gain(&declared, &[10, 10, 10], &[10, 9, 2]), Some(-0.2));
+        // Half of the votes agreeing counts as agreeing.
+        assert_eq!(baseline_gain(&declared, &[10, 10, 10], &[10, 9, 5]), Some(-1.0));
+        // Nobody in the majority declares: the smallest declaration.
+        assert_eq!(baseline_gain(&[None, Some(-0.3)], &[4, 4], &[4, 0]), Some(-0.3));
+        assert_eq!(baseline_gain(&[None, None], &[1, 1], &[1, 1]), None);
+        assert_eq!(baseline_gain(&[Some(f64::NAN)], &[0], &[0]), None);
+    }
+}
