@@ -4,7 +4,8 @@
 //! * one sweep of the truncated operator (sort-and-shift inner maximisation) on random sparse
 //!   MDPs of 500, 2,000 and 8,000 states (4 actions, 5 successors per pair, 200 visits of every
 //!   pair, the confidence scale chosen so every size has the same radius 0.4), with its
-//!   O(S log S) part (ranking the states) and the O(nnz) preparation of the confidence set.
+//!   O(S log S) part (ranking the states) and the O(nnz) preparation of the confidence set;
+//! * one cold planning call per learner (REGAL.C, R-max, TSDE) after 10,000 steps of its own data.
 //!
 //! `cargo bench --bench regal`; the figures are in docs/learning.md.
 
@@ -37,6 +38,35 @@ fn plan(c: &mut Criterion) {
             );
             group.bench_function(BenchmarkId::new(format!("cold-scale-{scale}"), spec), |b| {
                 b.iter(|| black_box(Planner::new().plan(&m, black_box(&counts), &config)))
+            });
+        }
+    }
+    group.finish();
+}
+
+/// One cold planning call per learner (the learner seam, issue 11) on each domain after 10,000
+/// steps of that learner's own data alone: REGAL.C (paper radius), R-max (m = 16) and TSDE (one
+/// posterior draw and its exact solve per call), so every learner's cost is a ratio to REGAL.C's
+/// measured in the same run.
+fn learners(c: &mut Criterion) {
+    let mut group = c.benchmark_group("learner-plan");
+    group.sample_size(20).measurement_time(Duration::from_secs(4));
+    for spec in ["combination-lock", "grid-world", "block-dude"] {
+        let m = Arc::new(domains::load(spec).unwrap());
+        for learner in ["regal", "rmax:16", "tsde"] {
+            let config = RegalConfig { optimism: learner.parse().unwrap(), ..RegalConfig::default() };
+            let horizon = Horizon { iterations: 1, steps: 10_000, record_step_rewards: false };
+            let mut run = RegalRun::new(m.clone(), config.clone(), horizon, 1).unwrap();
+            run.next_iteration().unwrap();
+            let counts = run.learner().counts().clone();
+            let mut rng = policy_advice::seeding::rng(1, policy_advice::seeding::streams::POSTERIOR);
+            let sweeps = Planner::new().plan_with(&m, &counts, &config, Some(&mut rng)).stats.sweeps;
+            eprintln!(
+                "{spec} {learner}: 10,000 steps, {} pairs tried, cold plan {sweeps} sweeps",
+                counts.pairs_tried()
+            );
+            group.bench_function(BenchmarkId::new(learner.to_string(), spec), |b| {
+                b.iter(|| black_box(Planner::new().plan_with(&m, black_box(&counts), &config, Some(&mut rng))))
             });
         }
     }
@@ -80,6 +110,6 @@ criterion_group! {
     name = benches;
     // No plots: criterion's plotting backend needs fonts a headless machine may not have.
     config = Criterion::default().without_plots();
-    targets = plan, sweep
+    targets = plan, learners, sweep
 }
 criterion_main!(benches);

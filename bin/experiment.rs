@@ -87,6 +87,8 @@ enum Command {
     Rho(Box<evaluation::rho::RhoOptions>),
     /// The negative-transfer test of Section 5 (a source policy as teacher on a target task).
     Transfer(Box<evaluation::transfer::TransferOptions>),
+    /// Learning curves of `experiment run` CSVs side by side (average reward and regret, SVG and PNG).
+    Plot(Box<evaluation::curves::PlotArgs>),
     /// A sharded sweep over (domain, teachers, method, beta, budget, seed).
     Sweep(Box<evaluation::sweep::SweepOptions>),
     /// Merge sweep shards into one CSV ordered by grid point.
@@ -564,6 +566,12 @@ fn try_main() -> Result<()> {
         Command::Sweep(args) => {
             let path = evaluation::sweep::run(&args, &Manifest::command_line())?;
             outln!("wrote {}", path.display());
+            Ok(())
+        }
+        Command::Plot(args) => {
+            for f in evaluation::curves::run(&args)? {
+                outln!("wrote {}", f.display());
+            }
             Ok(())
         }
         Command::Merge { files, out } => {

@@ -30,6 +30,12 @@
 
 use serde::{Deserialize, Serialize};
 
+/// Declared gains are the solver's, exact to about 1e-12: the rule uses them lowered by this much
+/// (rescaled units), so that a baseline whose gain is the smallest reward (a worst teacher's,
+/// declared as -0.99999999999995 on the grid world) never binds against a student earning
+/// exactly the smallest reward.
+pub const GAIN_TOLERANCE: f64 = 1e-9;
+
 /// The conservative rule's settings and its running totals (part of a mixing checkpoint).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Conservative {
@@ -65,9 +71,9 @@ impl Conservative {
         (reward - self.lo) / self.width
     }
 
-    /// A gain in the task's units, rescaled and clamped to [0, 1].
+    /// A gain in the task's units, rescaled, lowered by [`GAIN_TOLERANCE`] and clamped to [0, 1].
     pub fn rescale_gain(&self, gain: f64) -> f64 {
-        self.rescale(gain).clamp(0.0, 1.0)
+        (self.rescale(gain) - GAIN_TOLERANCE).clamp(0.0, 1.0)
     }
 
     /// Whether the student may play its own policy on the next step against a baseline of
@@ -144,10 +150,10 @@ mod tests {
 
     #[test]
     fn the_budget_by_hand() {
-        // Rewards in [-1, 0] (the lock): rescaled r + 1. Baseline gain 0 (task) = 1 rescaled.
+        // Rewards in [-1, 0]: rescaled r + 1. Baseline gain 0 (task) = 1 rescaled.
         let mut c = Conservative::new(0.25, (-1.0, 1.0)).unwrap();
-        let g = Some(c.rescale_gain(0.0));
-        assert_eq!(g, Some(1.0));
+        assert_eq!(c.rescale_gain(0.0), 1.0 - GAIN_TOLERANCE);
+        let g = Some(1.0);
         // t = 0: R = 0 >= 0.75 * 1? No: the first step follows the teacher.
         assert!(!c.own_allowed(g));
         // Four teacher steps of reward 0 (rescaled 1): R = 4 >= 0.75 * 5 = 3.75: own allowed.
@@ -169,6 +175,7 @@ mod tests {
         let fresh = Conservative::new(0.1, (-1.0, 1.0)).unwrap();
         assert!(fresh.own_allowed(Some(fresh.rescale_gain(-1.0))));
         assert_eq!(fresh.rescale_gain(3.0), 1.0, "clamped");
+        assert_eq!(fresh.rescale_gain(-1.0 + 1e-13), 0.0, "a gain at the floor up to rounding is the floor");
         assert!(c.check(7).is_ok() && c.check(8).is_err());
     }
 

@@ -251,6 +251,9 @@ impl GrandTeacher {
         if let Some((&s, _)) = self.answered.iter().find(|(&s, _)| s >= mdp.n_states()) {
             return Err(format!("the grand teacher has answers for state {s}, which the task does not have"));
         }
+        if self.counters.iter().any(|c| c.agreed > c.votes) {
+            return Err("the grand teacher counts more agreeing votes than votes".into());
+        }
         if self.answered.values().flatten().any(|&t| t >= self.counters.len()) {
             return Err("the grand teacher has answers from a teacher it does not count".into());
         }

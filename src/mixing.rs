@@ -19,6 +19,9 @@
 //!   beta_i > 0, every teacher is asked (docs/design.md §5), whether or not this step follows advice;
 //!   or offline (Algorithm 2) before the first iteration, a random walk whose steps are reported
 //!   ([`MixingRun::offline_report`]) and are neither learned from nor counted in the curve.
+//! * Conservative advice (`conservative: Some(alpha)`, not the paper's; [`crate::conservative`]):
+//!   before each step the rule may hold the student to the grand teacher's advice whatever the
+//!   beta coin says; the teachers are then consulted even when beta_i = 0.
 //! * [`Replan::Episodes`] (not the paper's, off by default) also replans inside an iteration
 //!   whenever UCRL2's episode rule fires, as REGAL.C alone does.
 //! * beta schedules ([`BetaSchedule`]): `exp:<p>` (beta_i = p^i; paper p = 0.5), `linear:<k>`
@@ -339,8 +342,10 @@ impl MixingConfig {
         }
         self.regal.validate()?;
         if let Some(a) = self.conservative {
-            crate::conservative::check_alpha(a)
-                .map_err(|e| MixingError::Invalid { field: "conservative", message: e.to_string() })?;
+            crate::conservative::check_alpha(a).map_err(|e| MixingError::Invalid {
+                field: "conservative",
+                message: format!("alpha {} is not in (0, 1]", e.0),
+            })?;
         }
         Ok(())
     }
@@ -434,8 +439,8 @@ impl MixingRun {
     /// A new run of `config` on `mdp`; every random choice derives from `seed`.
     pub fn new(mdp: Arc<Mdp>, config: MixingConfig, seed: u64) -> Result<Self, MixingError> {
         config.validate()?;
-        let learner = RegalLearner::new(&mdp, config.regal.clone())?;
-        let episodes = EpisodeRule::new(learner.counts());
+        let learner = RegalLearner::seeded(&mdp, config.regal.clone(), seed)?;
+        let episodes = learner.episode_rule();
         let conservative = match config.conservative {
             Some(alpha) => {
                 let (lo, hi) = crate::regal::reward_bounds(&mdp);

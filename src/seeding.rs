@@ -35,6 +35,8 @@ pub mod streams {
     pub const RUN: u64 = 1;
     /// Random tie-breaking of the grand teacher's vote.
     pub const TIES: u64 = 2;
+    /// The posterior draws of a sampling learner (TSDE).
+    pub const POSTERIOR: u64 = 3;
     /// Teacher policies drawn at random (teacher i uses `TEACHERS + i`).
     pub const TEACHERS: u64 = 1000;
 }

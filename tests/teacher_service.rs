@@ -34,6 +34,9 @@ async fn describe_health_and_reflection_answer() {
     assert_eq!((d.task.as_str(), d.states, d.actions), ("combination-lock:n=5", 6, 2));
     assert_eq!((d.policy.as_str(), d.default_budget, d.tokens_required), ("optimal", 6, false));
     assert_eq!(d.action_names, vec!["a", "b"]);
+    // The declared gain is the optimal policy's exact gain, (10 - n) / (n + 10) = 1/3.
+    let gain = d.policy_gain.expect("a teacher declares its policy's gain");
+    assert!((gain - 1.0 / 3.0).abs() < 1e-9, "{gain}");
 
     // Health.
     let channel = connect(&t.url(), None).await.unwrap();

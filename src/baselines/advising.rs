@@ -102,7 +102,7 @@ impl AdvisingRun {
         seed: u64,
     ) -> Result<Self, RegalError> {
         let AdvisingConfig { rule, budget, regal, horizon } = config;
-        let learner = RegalLearner::new(&mdp, regal)?;
+        let learner = RegalLearner::seeded(&mdp, regal, seed)?;
         let importance = (0..mdp.n_states())
             .map(|s| {
                 let v = mdp.pairs(s).map(|p| q[p]);

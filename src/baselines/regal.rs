@@ -21,8 +21,8 @@ pub struct RegalRun {
 impl RegalRun {
     /// A run of REGAL.C with `config` on `mdp`.
     pub fn new(mdp: Arc<Mdp>, config: RegalConfig, horizon: Horizon, seed: u64) -> Result<Self, RegalError> {
-        let learner = RegalLearner::new(&mdp, config)?;
-        let rule = EpisodeRule::new(learner.counts());
+        let learner = RegalLearner::seeded(&mdp, config, seed)?;
+        let rule = learner.episode_rule();
         let walker = Walker::new(&mdp, seed);
         Ok(RegalRun { mdp, horizon, learner, rule, replan: true, walker })
     }

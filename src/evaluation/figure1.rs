@@ -218,7 +218,7 @@ pub struct Figure1Args {
     /// REGAL.C's tie rules for the mixing loop, one set of settings each.
     #[arg(long, value_enum, value_delimiter = ',', default_values = ["advice", "least-tried"])]
     pub ties: Vec<TieBreak>,
-    /// The student's own learner: regal or rmax:<m> (see `experiment run --help`).
+    /// The student's own learner: regal, rmax:<m> or tsde (see `experiment run --help`).
     #[arg(long, default_value = "regal")]
     pub learner: String,
     /// Conservative advice at level alpha for the mixing loop (see `experiment run --help`).

@@ -7,6 +7,7 @@
 //! [`Experiment`], whose trials give the learning curves; this module only chooses the settings,
 //! aggregates the curves (mean ± standard error over trials), writes CSVs and plots.
 
+pub mod curves;
 pub mod figure1;
 pub mod manifest;
 pub mod rho;
@@ -104,7 +105,7 @@ pub struct TrialOptions {
     /// REGAL.C's tie rule in the mixing loop: advice or least-tried (see `experiment run --help`).
     #[arg(long, value_enum, default_value_t = crate::regal::TieBreak::Advice)]
     pub ties: crate::regal::TieBreak,
-    /// The student's own learner: regal or rmax:<m> (see `experiment run --help`).
+    /// The student's own learner: regal, rmax:<m> or tsde (see `experiment run --help`).
     #[arg(long, default_value = "regal")]
     pub learner: String,
     /// Conservative advice at level alpha for the mixing loop (see `experiment run --help`).

@@ -127,8 +127,9 @@ pub struct LearnerArgs {
     /// earlier rule; pi_hat_1 uniform). REGAL.C alone always uses least-tried.
     #[arg(long, value_enum, default_value_t = TieBreak::Advice)]
     pub ties: TieBreak,
-    /// The student's own learner: regal (REGAL.C, the paper's) or rmax:<m> (R-max with
-    /// known-ness threshold m). It is also the learner of REGAL.C alone (`--method regal`) and of
+    /// The student's own learner: regal (REGAL.C, the paper's), rmax:<m> (R-max with
+    /// known-ness threshold m) or tsde (posterior sampling with dynamic episodes, Dirichlet(1/|S|)
+    /// prior, seeded by the trial). It is also the learner of REGAL.C alone (`--method regal`) and of
     /// the advising baselines.
     #[arg(long, default_value = "regal")]
     pub learner: String,

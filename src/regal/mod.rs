@@ -33,6 +33,7 @@
 //! REGAL.C baseline and the single-teacher baselines all learn through it.
 
 pub mod inner;
+pub mod learners;
 pub mod planner;
 
 pub use planner::{l1_radius, reward_bounds, reward_radius, MixedState, Plan, PlanStats, Planner};
@@ -100,6 +101,9 @@ pub enum Optimism {
         /// The known-ness threshold (at least 1).
         m: u64,
     },
+    /// TSDE (Ouyang et al. 2017): a model drawn from the Dirichlet(1/|S|) posterior at every
+    /// plan, solved exactly; TSDE's episode rule ([`learners::Tsde`]).
+    Tsde,
 }
 
 impl FromStr for Optimism {
@@ -108,12 +112,13 @@ impl FromStr for Optimism {
         let bad = |message: String| RegalError::Invalid { field: "learner", message };
         match s.split_once(':') {
             None if s == "regal" => Ok(Optimism::Regal),
+            None if s == "tsde" => Ok(Optimism::Tsde),
             Some(("rmax", m)) => match m.parse::<u64>() {
                 Ok(m) if m >= 1 => Ok(Optimism::Rmax { m }),
                 _ => Err(bad(format!("{s:?}: the known-ness threshold m must be a whole number >= 1"))),
             },
             None if s == "rmax" => Err(bad("rmax needs its known-ness threshold, e.g. rmax:16".into())),
-            _ => Err(bad(format!("{s:?}: expected regal or rmax:<m>"))),
+            _ => Err(bad(format!("{s:?}: expected regal, rmax:<m> or tsde"))),
         }
     }
 }
@@ -123,6 +128,7 @@ impl fmt::Display for Optimism {
         match self {
             Optimism::Regal => f.write_str("regal"),
             Optimism::Rmax { m } => write!(f, "rmax:{m}"),
+            Optimism::Tsde => f.write_str("tsde"),
         }
     }
 }
@@ -506,24 +512,59 @@ impl StochasticPolicy {
 pub struct EpisodeRule {
     start: Vec<u64>,
     episodes: u64,
+    /// TSDE's rule instead (see [`EpisodeRule::tsde`]); absent in UCRL2's and older checkpoints.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    tsde: Option<TsdeClock>,
+}
+
+/// TSDE's episode clock: the step and length of episodes.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+struct TsdeClock {
+    /// Steps of data at the start of the current episode.
+    start_t: u64,
+    /// Length of the previous episode (0 before the second).
+    previous: u64,
 }
 
 impl EpisodeRule {
     /// A rule whose first episode starts with `counts`.
     pub fn new(counts: &Counts) -> Self {
-        EpisodeRule { start: counts.n.clone(), episodes: 1 }
+        EpisodeRule { start: counts.n.clone(), episodes: 1, tsde: None }
+    }
+
+    /// TSDE's rule (Ouyang et al. 2017): the episode ends once its length exceeds the previous
+    /// episode's, or once some pair's count exceeds twice its count at the episode's start.
+    pub fn tsde(counts: &Counts) -> Self {
+        EpisodeRule { tsde: Some(TsdeClock { start_t: counts.total, previous: 0 }), ..EpisodeRule::new(counts) }
+    }
+
+    /// The rule of learner `optimism`: TSDE's for TSDE, UCRL2's for the others.
+    pub fn for_learner(counts: &Counts, optimism: Optimism) -> Self {
+        match optimism {
+            Optimism::Tsde => Self::tsde(counts),
+            _ => Self::new(counts),
+        }
     }
 
     /// Start a new episode with the current counts.
     pub fn begin(&mut self, counts: &Counts) {
         self.start.clone_from(&counts.n);
         self.episodes += 1;
+        if let Some(c) = &mut self.tsde {
+            c.previous = counts.total - c.start_t;
+            c.start_t = counts.total;
+        }
     }
 
     /// Whether the episode must end after pair `p` was just recorded.
     #[inline]
     pub fn should_end(&self, counts: &Counts, p: usize) -> bool {
-        counts.n[p] - self.start[p] >= self.start[p].max(1)
+        match &self.tsde {
+            None => counts.n[p] - self.start[p] >= self.start[p].max(1),
+            // t > t_k + T_{k-1} (T_0 = 0: an episode is at most one step longer than the one
+            // before), or N_t(s,a) > 2 N_{t_k}(s,a).
+            Some(c) => counts.total - c.start_t > c.previous || counts.n[p] > 2 * self.start[p],
+        }
     }
 
     /// Episodes started so far.
@@ -537,6 +578,9 @@ impl EpisodeRule {
             return Err("the episode rule does not fit the counts".into());
         }
         if self.start.iter().zip(&counts.n).any(|(s, n)| s > n) {
+            return Err("the episode rule starts beyond the counts".into());
+        }
+        if self.tsde.is_some_and(|c| c.start_t > counts.total) {
             return Err("the episode rule starts beyond the counts".into());
         }
         Ok(())
@@ -553,6 +597,10 @@ pub struct RegalLearner {
     policy: Option<StochasticPolicy>,
     last: Option<PlanStats>,
     plans: u64,
+    /// The posterior learner's generator (TSDE only; absent for the others and in older
+    /// checkpoints).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    sampler: Option<rand_pcg::Pcg64>,
 }
 
 impl RegalLearner {
@@ -560,6 +608,9 @@ impl RegalLearner {
     pub fn check(&self, mdp: &Mdp) -> Result<(), String> {
         self.config.validate().map_err(|e| e.to_string())?;
         self.counts.check(mdp)?;
+        if learners::is_posterior(self.config.optimism) != self.sampler.is_some() {
+            return Err("the learner's generator does not match its kind".into());
+        }
         if let Some(p) = &self.policy {
             p.check(mdp)?;
         }
@@ -568,7 +619,15 @@ impl RegalLearner {
 
     /// A learner with no data for task `mdp`.
     pub fn new(mdp: &Mdp, config: RegalConfig) -> Result<Self, RegalError> {
+        Self::seeded(mdp, config, 0)
+    }
+
+    /// A learner with no data for task `mdp` whose random draws (TSDE's posterior samples)
+    /// derive from `seed`; the other learners draw nothing.
+    pub fn seeded(mdp: &Mdp, config: RegalConfig, seed: u64) -> Result<Self, RegalError> {
         config.validate()?;
+        let sampler = learners::is_posterior(config.optimism)
+            .then(|| crate::seeding::rng(seed, crate::seeding::streams::POSTERIOR));
         Ok(RegalLearner {
             config,
             counts: Counts::new(mdp),
@@ -576,7 +635,13 @@ impl RegalLearner {
             policy: None,
             last: None,
             plans: 0,
+            sampler,
         })
+    }
+
+    /// A new episode rule for this learner (TSDE's for TSDE, UCRL2's otherwise).
+    pub fn episode_rule(&self) -> EpisodeRule {
+        EpisodeRule::for_learner(&self.counts, self.config.optimism)
     }
 
     /// The settings.
@@ -612,7 +677,7 @@ impl RegalLearner {
 
     /// Recompute the policy from all the data (warm-started).
     pub fn replan(&mut self, mdp: &Mdp) -> &PlanStats {
-        let plan = self.planner.plan(mdp, &self.counts, &self.config);
+        let plan = self.planner.plan_with(mdp, &self.counts, &self.config, self.sampler.as_mut());
         if !plan.stats.converged {
             tracing::warn!(
                 sweeps = plan.stats.sweeps,

@@ -2,8 +2,10 @@
 //! ScOpt, Fruit, Pirotta, Lazaric & Ortner, ICML 2018), see the module docs of [`crate::regal`].
 
 use super::inner::{extreme_value, rank_states, Direction};
-use super::{Counts, Optimism, RegalConfig, RewardModel, StochasticPolicy};
+use super::learners::{self, BaseLearner, PairContext};
+use super::{Counts, Optimism, RegalConfig, StochasticPolicy};
 use crate::mdp::Mdp;
+use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
 
 /// Optimistic action values within this relative tolerance of the best tie with it (the plan keeps
@@ -84,6 +86,8 @@ struct Scratch {
     prepared: bool,
     /// The task's reward range (lowest reward, width), set by `prepare`.
     bounds: (f64, f64),
+    /// The posterior learner's scratch.
+    seen: Vec<bool>,
 }
 
 /// The planner: the warm-start values (part of a checkpoint) and its buffers.
@@ -163,11 +167,34 @@ impl Planner {
     /// Build the confidence set from the counts (O(nnz)). Low level: [`Planner::plan`] calls it;
     /// public for benchmarks of single sweeps.
     pub fn prepare(&mut self, mdp: &Mdp, counts: &Counts, config: &RegalConfig) {
+        self.prepare_with(mdp, counts, config, None)
+    }
+
+    /// [`Planner::prepare`] with the generator of a posterior-sampling learner (TSDE draws its
+    /// model from it; without one it draws from a generator seeded 0).
+    pub fn prepare_with(&mut self, mdp: &Mdp, counts: &Counts, config: &RegalConfig, rng: Option<&mut Pcg64>) {
         let sc = &mut self.scratch;
-        let (n_s, n_a, t) = (mdp.n_states(), mdp.n_actions(), counts.total());
+        let n_s = mdp.n_states();
         // One pass over the pairs, no more than the pass over the counts below.
         sc.bounds = reward_width(mdp);
-        let (lo, width) = sc.bounds;
+        let bounds = sc.bounds;
+        let width = sc.bounds.1;
+        let mut fallback;
+        let mut seen = std::mem::take(&mut sc.seen);
+        let mut learner: Box<dyn BaseLearner + '_> = match config.optimism {
+            Optimism::Regal => Box::new(learners::Regal),
+            Optimism::Rmax { m } => Box::new(learners::Rmax { m }),
+            Optimism::Tsde => {
+                let rng = match rng {
+                    Some(r) => r,
+                    None => {
+                        fallback = crate::seeding::rng(0, crate::seeding::streams::POSTERIOR);
+                        &mut fallback
+                    }
+                };
+                Box::new(learners::Tsde { rng, seen: &mut seen })
+            }
+        };
         sc.offsets.clear();
         sc.next.clear();
         sc.prob.clear();
@@ -176,35 +203,15 @@ impl Planner {
         sc.count.clear();
         sc.offsets.push(0);
         for p in 0..mdp.n_pairs() {
-            let n = counts.n(p);
-            for &(s2, c) in counts.successors(p) {
-                sc.next.push(s2);
-                sc.prob.push(c as f64 / n as f64);
-            }
+            let cx = PairContext { mdp, counts, config, pair: p, bounds };
+            let (radius, r) = learner.pair_model(&cx, &mut sc.next, &mut sc.prob);
             sc.offsets.push(sc.next.len());
-            // R-max: an unknown pair may go anywhere and pays the most; a known one is exact.
-            let (radius, unknown) = match config.optimism {
-                Optimism::Regal => (l1_radius(n_s, n_a, t, config.delta, n, config.confidence_scale), false),
-                Optimism::Rmax { m } if n < m => (2.0, true),
-                Optimism::Rmax { .. } => (0.0, false),
-            };
             sc.radius.push(radius);
-            let r = match config.rewards {
-                _ if unknown => 1.0,
-                RewardModel::Known => (mdp.pair_reward(p) - lo) / width,
-                RewardModel::Estimated if n == 0 => 1.0,
-                RewardModel::Estimated => {
-                    let mean = (counts.reward_sum(p) / n as f64 - lo) / width;
-                    let bonus = match config.optimism {
-                        Optimism::Regal => reward_radius(n_s, n_a, t, config.delta, n, config.confidence_scale),
-                        Optimism::Rmax { .. } => 0.0,
-                    };
-                    (mean + bonus).min(1.0)
-                }
-            };
             sc.reward.push(r);
-            sc.count.push(n);
+            sc.count.push(counts.n(p));
         }
+        drop(learner);
+        sc.seen = seen;
         sc.span_bound = config.span_bound / width / config.tau;
         sc.lu.resize(n_s, 0.0);
         if self.u.len() != n_s {
@@ -261,7 +268,13 @@ impl Planner {
     /// Run span-constrained extended value iteration on the data in `counts` and return the
     /// (possibly stochastic) policy with its statistics. Warm-starts from the previous call.
     pub fn plan(&mut self, mdp: &Mdp, counts: &Counts, config: &RegalConfig) -> Plan {
-        self.prepare(mdp, counts, config);
+        self.plan_with(mdp, counts, config, None)
+    }
+
+    /// [`Planner::plan`] with the generator of a posterior-sampling learner (see
+    /// [`Planner::prepare_with`]).
+    pub fn plan_with(&mut self, mdp: &Mdp, counts: &Counts, config: &RegalConfig, rng: Option<&mut Pcg64>) -> Plan {
+        self.prepare_with(mdp, counts, config, rng);
         let tau = config.tau;
         let eps = config.epsilon.unwrap_or_else(|| 1.0 / (counts.total().max(1) as f64).sqrt());
         let mut sweeps = 0;

@@ -356,3 +356,108 @@ fn rmax_known_pairs_are_exact_and_unknown_ones_fully_optimistic() {
     assert!((plan.stats.optimistic_gain - 1.0).abs() < 1e-6, "{}", plan.stats.optimistic_gain);
     assert_eq!(plan.policy.greedy_actions(&lock)[3], 1, "the unknown pair");
 }
+
+/// TSDE's episode rule by hand: without doubling an episode is one step longer than the one
+/// before (T_0 = 0); a pair whose count exceeds twice its count at the start ends it sooner.
+#[test]
+fn tsde_episodes_grow_by_one_step_or_end_on_doubling() {
+    let m = chain(false);
+    let (a, b) = (m.pair_of(0, 0).unwrap(), m.pair_of(2, 0).unwrap());
+    let mut c = Counts::new(&m);
+    // Ten visits of `b` first, so that visiting it again never doubles within these episodes.
+    for _ in 0..10 {
+        c.record(b, 2, 1.0);
+    }
+    let mut rule = EpisodeRule::tsde(&c);
+    assert_eq!("tsde".parse::<Optimism>().unwrap(), Optimism::Tsde);
+    assert_eq!(Optimism::Tsde.to_string(), "tsde");
+    // Episode 1 (T_0 = 0): ends after its first step.
+    c.record(b, 2, 1.0);
+    assert!(rule.should_end(&c, b));
+    rule.begin(&c);
+    // Episode 2: T_1 = 1, so it ends after 2 steps.
+    c.record(b, 2, 1.0);
+    assert!(!rule.should_end(&c, b));
+    c.record(b, 2, 1.0);
+    assert!(rule.should_end(&c, b));
+    rule.begin(&c);
+    // Episode 3 (T_2 = 2): a pair never seen at the start (a: 0 -> 1 > 0) ends it at once.
+    c.record(a, 1, 0.0);
+    assert!(rule.should_end(&c, a));
+    rule.begin(&c);
+    // Episode 4 (T_3 = 1, N(a) = 1 at the start): a second visit of `a` (2, not > 2 x 1) does
+    // not end it; the next step does, by length (2 > T_3 = 1).
+    c.record(a, 1, 0.0);
+    assert!(!rule.should_end(&c, a));
+    c.record(b, 2, 1.0);
+    assert!(rule.should_end(&c, b));
+    assert_eq!(rule.episodes(), 4);
+    assert!(rule.check(&c).is_ok());
+}
+
+/// A TSDE draw: a distribution for every pair, on the seen successors (plus the unseen states'
+/// prior share), concentrating on P_hat as the counts grow; reproducible by seed.
+#[test]
+fn tsde_draws_are_posterior_samples() {
+    let lock = combination_lock::build(10); // 11 states: every unseen state gets its own draw
+    let config = RegalConfig { optimism: Optimism::Tsde, epsilon: Some(1e-10), ..RegalConfig::default() };
+    let draw = |counts: &Counts, seed: u64| {
+        let mut planner = Planner::new();
+        let mut rng = crate::seeding::rng(seed, crate::seeding::streams::POSTERIOR);
+        planner.prepare_with(&lock, counts, &config, Some(&mut rng));
+        (0..lock.n_pairs()).map(|p| planner.confidence_set(p)).collect::<Vec<_>>()
+    };
+    let none = Counts::new(&lock);
+    let d = draw(&none, 1);
+    for (support, radius) in &d {
+        assert_eq!(*radius, 0.0, "a sampled model is solved exactly");
+        let mass: f64 = support.iter().map(|e| e.1).sum();
+        assert!((mass - 1.0).abs() < 1e-12 && support.iter().all(|e| e.1 >= 0.0));
+        assert_eq!(support.len(), 11, "no data: every state may follow");
+    }
+    assert_eq!(draw(&none, 1), d, "the same seed gives the same draw");
+    assert_ne!(draw(&none, 2), d);
+    // 10,000 visits of every transition's share: the draw is within 0.02 of P_hat.
+    let many = exact_counts(&lock, 10_000.0);
+    for (p, (support, _)) in draw(&many, 3).iter().enumerate() {
+        for t in lock.transitions(p) {
+            let q: f64 = support.iter().filter(|e| e.0 == t.next).map(|e| e.1).sum();
+            assert!((q - t.prob).abs() < 0.02, "pair {p}: {q} vs {}", t.prob);
+        }
+    }
+    // A large task (stick-breaking for the unseen states): still a distribution.
+    let big = crate::domains::load("grid-world").unwrap();
+    assert!(big.n_states() > learners::EXACT_UNSEEN);
+    let mut planner = Planner::new();
+    let mut rng = crate::seeding::rng(4, crate::seeding::streams::POSTERIOR);
+    planner.prepare_with(&big, &Counts::new(&big), &config, Some(&mut rng));
+    for p in 0..big.n_pairs() {
+        let (support, _) = planner.confidence_set(p);
+        let mass: f64 = support.iter().map(|e| e.1).sum();
+        assert!((mass - 1.0).abs() < 1e-9 && support.len() <= 1 + learners::EXACT_UNSEEN, "pair {p}");
+    }
+}
+
+/// With every pair known almost exactly, TSDE's sampled model is the true one up to noise and
+/// it plans the optimal policy of the lock.
+#[test]
+fn tsde_on_a_well_known_lock_plans_the_optimal_policy() {
+    let lock = combination_lock::build(10);
+    let counts = exact_counts(&lock, 10_000.0);
+    let config = RegalConfig { optimism: Optimism::Tsde, ..exact_config(1000.0) };
+    let mut learner = RegalLearner::seeded(&lock, config, 9).unwrap();
+    for (p, next, r) in (0..lock.n_pairs())
+        .flat_map(|p| counts.successors(p).iter().map(move |&(s, c)| (p, s as usize, c)))
+        .flat_map(|(p, s, c)| std::iter::repeat_n((p, s, lock.pair_reward(p)), c as usize))
+    {
+        learner.observe(p, next, r);
+    }
+    learner.replan(&lock);
+    let exact = solve(&lock, &SolveOptions::default()).unwrap();
+    assert_eq!(learner.policy().unwrap().greedy_actions(&lock), exact.policy);
+    // The sampled return probability of state 10 is 0.1 with s.d. 0.003, so the sampled gain
+    // (1/p - 10) / (1/p + 10) has s.d. about 0.015: within 0.05 (over 3 s.d.).
+    let gain = learner.last_plan().unwrap().optimistic_gain;
+    assert!((gain - exact.gain).abs() < 0.05, "sampled gain {gain} vs {}", exact.gain);
+    assert!(learner.check(&lock).is_ok());
+}
