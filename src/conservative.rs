@@ -107,7 +107,12 @@ impl Conservative {
     /// Whether the totals fit a run of `steps` steps (for checkpoints).
     pub fn check(&self, steps: u64) -> Result<(), String> {
         check_alpha(self.alpha).map_err(|e| e.to_string())?;
-        if self.steps != steps || self.forced > steps || !self.reward.is_finite() || !(self.width > 0.0) {
+        if self.steps != steps
+            || self.forced > steps
+            || !self.reward.is_finite()
+            || self.width.is_nan()
+            || self.width <= 0.0
+        {
             return Err(format!("the conservative totals ({} steps) do not fit the run ({steps} steps)", self.steps));
         }
         Ok(())
