@@ -4,6 +4,7 @@
 
 pub mod advisor;
 pub mod baselines;
+pub mod conservative;
 pub mod grand_teacher;
 pub mod measures;
 pub mod mixing;

@@ -258,6 +258,9 @@ pub struct TeacherStatus {
     pub policy: Option<String>,
     /// Its logical teacher id, once it has described itself (`None` or empty: none told).
     pub teacher_id: Option<String>,
+    /// The gain it declares for its policy (`Describe.policy_gain`), once it has described itself.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub policy_gain: Option<f64>,
     /// Whether its fingerprint has been checked.
     pub verified: bool,
     /// Whether its last contact succeeded (a teacher that refused the student is not alive).
@@ -287,6 +290,7 @@ pub struct TeacherStatus {
     /// Last error seen, if any.
     pub last_error: Option<String>,
 }
+
 
 struct Teacher {
     client: Option<Client>,
@@ -320,6 +324,8 @@ struct Described {
     client: Client,
     policy: String,
     teacher_id: String,
+    /// The gain it declares for its policy (`Describe.policy_gain`).
+    policy_gain: Option<f64>,
 }
 
 /// The outcome of one teacher's query within a round.
@@ -340,6 +346,7 @@ impl Teacher {
         self.client = Some(d.client);
         self.status.policy = Some(d.policy);
         self.status.teacher_id = Some(d.teacher_id);
+        self.status.policy_gain = d.policy_gain;
         self.status.verified = true;
     }
 
@@ -686,7 +693,7 @@ impl RemoteAdvisor {
                         message: "the teacher requires a bearer token (--token)".into(),
                     }));
                 }
-                Ok(Described { client, policy: d.policy, teacher_id: d.teacher_id })
+                Ok(Described { client, policy: d.policy, teacher_id: d.teacher_id, policy_gain: d.policy_gain })
             };
             match tokio::time::timeout(timeout, attempt).await {
                 Ok(r) => r,
@@ -1038,6 +1045,10 @@ impl Advisor for RemoteAdvisor {
 
     fn labels(&self) -> Vec<String> {
         self.teachers.iter().map(|t| t.status.addr.clone()).collect()
+    }
+
+    fn declared_gains(&self) -> Vec<Option<f64>> {
+        self.teachers.iter().map(|t| t.status.policy_gain).collect()
     }
 }
 

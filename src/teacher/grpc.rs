@@ -254,6 +254,7 @@ impl Inner {
             action_names: i.action_names.clone(),
             tokens_required: self.tokens.is_some(),
             teacher_id: self.ledger.teacher_id().to_string(),
+            policy_gain: i.policy_gain,
         })
     }
 

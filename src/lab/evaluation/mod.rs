@@ -7,6 +7,7 @@
 //! [`Experiment`], whose trials give the learning curves; this module only chooses the settings,
 //! aggregates the curves (mean ± standard error over trials), writes CSVs and plots.
 
+pub mod curves;
 pub mod figure1;
 pub mod manifest;
 pub mod rho;
@@ -104,9 +105,13 @@ pub struct TrialOptions {
     /// REGAL.C's tie rule in the mixing loop: advice or least-tried (see `experiment run --help`).
     #[arg(long, value_enum, default_value_t = crate::learn::regal::TieBreak::Advice)]
     pub ties: crate::learn::regal::TieBreak,
-    /// The student's own learner: regal or rmax:<m> (see `experiment run --help`).
+    /// The student's own learner: regal, rmax:<m> or tsde (see `experiment run --help`).
     #[arg(long, default_value = "regal")]
     pub learner: String,
+    /// Conservative advice at level alpha for the mixing loop (see `experiment run --help`).
+    #[arg(long)]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub conservative: Option<f64>,
 }
 
 impl TrialOptions {
@@ -136,6 +141,7 @@ impl TrialOptions {
         a.learner.steps = self.steps;
         a.learner.ties = self.ties;
         a.learner.learner = self.learner.clone();
+        a.learner.conservative = conservative_for(method, self.conservative);
         a.jobs = self.jobs;
         Ok(Experiment::from_args(&a)?)
     }
@@ -149,6 +155,12 @@ impl TrialOptions {
     pub fn seeds(&self) -> serde_json::Value {
         manifest::trial_seeds(self.seed, self.trials.max(self.rollouts))
     }
+}
+
+/// The conservative level of a setting: `alpha` for the methods that follow a grand teacher
+/// (ours, reuse:<psi>), none for the others.
+pub fn conservative_for(method: &str, alpha: Option<f64>) -> Option<f64> {
+    alpha.filter(|_| method == "ours" || method.starts_with("reuse:"))
 }
 
 /// `object` (a JSON object) with the fields of `extra` added: how a manifest's `config` gets

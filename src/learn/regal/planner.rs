@@ -2,8 +2,10 @@
 //! ScOpt, Fruit, Pirotta, Lazaric & Ortner, ICML 2018), see the module docs of [`crate::learn::regal`].
 
 use super::inner::{extreme_states, extreme_value, Direction};
-use super::{Counts, Optimism, RegalConfig, RewardModel, StochasticPolicy};
+use super::learners::{self, BaseLearner, PairContext};
+use super::{Counts, Optimism, RegalConfig, StochasticPolicy};
 use crate::task::mdp::Mdp;
+use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
 
 /// Optimistic action values within this relative tolerance of the best tie with it (the plan keeps
@@ -82,6 +84,8 @@ struct Scratch {
     prepared: bool,
     /// The task's reward range (lowest reward, width), set by `prepare`.
     bounds: (f64, f64),
+    /// The posterior learner's scratch.
+    seen: Vec<bool>,
 }
 
 /// The planner: the warm-start values (part of a checkpoint) and its buffers.
@@ -118,7 +122,7 @@ pub fn l1_radius(n_states: usize, n_actions: usize, t: u64, delta: f64, n: u64, 
 }
 
 /// The count-free part of [`l1_radius`], 12 |S| log(2 |A| t / delta): one logarithm per call.
-fn l1_numerator(n_states: usize, n_actions: usize, t: u64, delta: f64) -> f64 {
+pub(crate) fn l1_numerator(n_states: usize, n_actions: usize, t: u64, delta: f64) -> f64 {
     let t = t.max(1) as f64;
     let log = (2.0 * n_actions as f64 * t / delta).ln().max(0.0);
     12.0 * n_states as f64 * log
@@ -131,7 +135,7 @@ pub fn reward_radius(n_states: usize, n_actions: usize, t: u64, delta: f64, n: u
 }
 
 /// The count-free part of [`reward_radius`], 7 log(2 |S| |A| t / delta).
-fn reward_numerator(n_states: usize, n_actions: usize, t: u64, delta: f64) -> f64 {
+pub(crate) fn reward_numerator(n_states: usize, n_actions: usize, t: u64, delta: f64) -> f64 {
     let t = t.max(1) as f64;
     let log = (2.0 * (n_states * n_actions) as f64 * t / delta).ln().max(0.0);
     7.0 * log
@@ -164,15 +168,36 @@ impl Planner {
     /// Build the confidence set from the counts (O(nnz)). Low level: [`Planner::plan`] calls it;
     /// public for benchmarks of single sweeps.
     pub fn prepare(&mut self, mdp: &Mdp, counts: &Counts, config: &RegalConfig) {
+        self.prepare_with(mdp, counts, config, None)
+    }
+
+    /// [`Planner::prepare`] with the generator of a posterior-sampling learner (TSDE draws its
+    /// model from it; without one it draws from a generator seeded 0).
+    pub fn prepare_with(&mut self, mdp: &Mdp, counts: &Counts, config: &RegalConfig, rng: Option<&mut Pcg64>) {
         let sc = &mut self.scratch;
         let (n_s, n_a, t) = (mdp.n_states(), mdp.n_actions(), counts.total());
         // O(1): the task keeps its reward range.
         sc.bounds = reward_width(mdp);
-        let (lo, width) = sc.bounds;
+        let bounds = sc.bounds;
+        let width = sc.bounds.1;
         // The logarithms depend on the call, not the pair: once per call.
-        let (l1_num, reward_num) =
-            (l1_numerator(n_s, n_a, t, config.delta), reward_numerator(n_s, n_a, t, config.delta));
-        let scale = config.confidence_scale;
+        let numerators = (l1_numerator(n_s, n_a, t, config.delta), reward_numerator(n_s, n_a, t, config.delta));
+        let mut fallback;
+        let mut seen = std::mem::take(&mut sc.seen);
+        let mut learner: Box<dyn BaseLearner + '_> = match config.optimism {
+            Optimism::Regal => Box::new(learners::Regal),
+            Optimism::Rmax { m } => Box::new(learners::Rmax { m }),
+            Optimism::Tsde => {
+                let rng = match rng {
+                    Some(r) => r,
+                    None => {
+                        fallback = crate::task::seeding::rng(0, crate::task::seeding::streams::POSTERIOR);
+                        &mut fallback
+                    }
+                };
+                Box::new(learners::Tsde { rng, seen: &mut seen })
+            }
+        };
         sc.offsets.clear();
         sc.next.clear();
         sc.prob.clear();
@@ -186,39 +211,15 @@ impl Planner {
         sc.count.reserve(n_pairs);
         sc.offsets.push(0);
         for p in 0..n_pairs {
-            let n = counts.n(p);
-            // R-max: an unknown pair may go anywhere and pays the most; a known one is exact.
-            let (radius, unknown) = match config.optimism {
-                Optimism::Regal => (scale * (l1_num / n.max(1) as f64).sqrt(), false),
-                Optimism::Rmax { m } if n < m => (2.0, true),
-                Optimism::Rmax { .. } => (0.0, false),
-            };
-            // A ball of radius >= 2 holds the whole simplex: the sweeps never read its centre, so
-            // it is not copied (see `confidence_set`).
-            if radius < 2.0 {
-                for &(s2, c) in counts.successors(p) {
-                    sc.next.push(s2);
-                    sc.prob.push(c as f64 / n as f64);
-                }
-            }
+            let cx = PairContext { mdp, counts, config, pair: p, bounds, numerators };
+            let (radius, r) = learner.pair_model(&cx, &mut sc.next, &mut sc.prob);
             sc.offsets.push(sc.next.len());
             sc.radius.push(radius);
-            let r = match config.rewards {
-                _ if unknown => 1.0,
-                RewardModel::Known => (mdp.pair_reward(p) - lo) / width,
-                RewardModel::Estimated if n == 0 => 1.0,
-                RewardModel::Estimated => {
-                    let mean = (counts.reward_sum(p) / n as f64 - lo) / width;
-                    let bonus = match config.optimism {
-                        Optimism::Regal => scale * (reward_num / (2.0 * n.max(1) as f64)).sqrt(),
-                        Optimism::Rmax { .. } => 0.0,
-                    };
-                    (mean + bonus).min(1.0)
-                }
-            };
             sc.reward.push(r);
-            sc.count.push(n);
+            sc.count.push(counts.n(p));
         }
+        drop(learner);
+        sc.seen = seen;
         sc.span_bound = config.span_bound / width / config.tau;
         sc.lu.resize(n_s, 0.0);
         if self.u.len() != n_s {
@@ -275,7 +276,13 @@ impl Planner {
     /// Run span-constrained extended value iteration on the data in `counts` and return the
     /// (possibly stochastic) policy with its statistics. Warm-starts from the previous call.
     pub fn plan(&mut self, mdp: &Mdp, counts: &Counts, config: &RegalConfig) -> Plan {
-        self.prepare(mdp, counts, config);
+        self.plan_with(mdp, counts, config, None)
+    }
+
+    /// [`Planner::plan`] with the generator of a posterior-sampling learner (see
+    /// [`Planner::prepare_with`]).
+    pub fn plan_with(&mut self, mdp: &Mdp, counts: &Counts, config: &RegalConfig, rng: Option<&mut Pcg64>) -> Plan {
+        self.prepare_with(mdp, counts, config, rng);
         let tau = config.tau;
         let eps = config.epsilon.unwrap_or_else(|| 1.0 / (counts.total().max(1) as f64).sqrt());
         let mut sweeps = 0;
