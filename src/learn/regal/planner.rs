@@ -384,12 +384,19 @@ impl Planner {
         (StochasticPolicy::with_ties(choices, ties), mixed, infeasible)
     }
 
-    /// The confidence set of pair `p` as prepared by the last call from `counts`: `P_hat`'s
-    /// support and the L1 radius (for checks and reports; allocates).
+    /// The confidence set of pair `p` as prepared by the last call: its centre (the learner's
+    /// model: `P_hat` from `counts`, or TSDE's draw) and the L1 radius (for checks and reports;
+    /// allocates). A ball of radius >= 2 is not stored by the planner; its centre is `P_hat`.
     pub fn confidence_set(&self, counts: &Counts, p: usize) -> (Vec<(usize, f64)>, f64) {
-        let n = counts.n(p);
-        let support = counts.successors(p).iter().map(|&(s, c)| (s as usize, c as f64 / n as f64)).collect();
-        (support, self.scratch.radius[p])
+        let sc = &self.scratch;
+        let (a, b) = (sc.offsets[p], sc.offsets[p + 1]);
+        let support = if a == b && sc.radius[p] >= 2.0 {
+            let n = counts.n(p);
+            counts.successors(p).iter().map(|&(s, c)| (s as usize, c as f64 / n as f64)).collect()
+        } else {
+            sc.next[a..b].iter().map(|&s| s as usize).zip(sc.prob[a..b].iter().copied()).collect()
+        };
+        (support, sc.radius[p])
     }
 
     /// The planner's reward of pair `p` as prepared by the last call (rescaled to [0, 1]).

@@ -405,7 +405,7 @@ fn tsde_draws_are_posterior_samples() {
         let mut planner = Planner::new();
         let mut rng = crate::task::seeding::rng(seed, crate::task::seeding::streams::POSTERIOR);
         planner.prepare_with(&lock, counts, &config, Some(&mut rng));
-        (0..lock.n_pairs()).map(|p| planner.confidence_set(p)).collect::<Vec<_>>()
+        (0..lock.n_pairs()).map(|p| planner.confidence_set(counts, p)).collect::<Vec<_>>()
     };
     let none = Counts::new(&lock);
     let d = draw(&none, 1);
@@ -430,9 +430,10 @@ fn tsde_draws_are_posterior_samples() {
     assert!(big.n_states() > learners::EXACT_UNSEEN);
     let mut planner = Planner::new();
     let mut rng = crate::task::seeding::rng(4, crate::task::seeding::streams::POSTERIOR);
-    planner.prepare_with(&big, &Counts::new(&big), &config, Some(&mut rng));
+    let none = Counts::new(&big);
+    planner.prepare_with(&big, &none, &config, Some(&mut rng));
     for p in 0..big.n_pairs() {
-        let (support, _) = planner.confidence_set(p);
+        let (support, _) = planner.confidence_set(&none, p);
         let mass: f64 = support.iter().map(|e| e.1).sum();
         assert!((mass - 1.0).abs() < 1e-9 && support.len() <= 1 + learners::EXACT_UNSEEN, "pair {p}");
     }
