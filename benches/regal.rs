@@ -12,9 +12,9 @@
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use policy_advice::learn::baselines::regal::RegalRun;
 use policy_advice::learn::baselines::{Horizon, Run};
-use policy_advice::task::domains;
 use policy_advice::learn::regal::inner::extreme_states;
 use policy_advice::learn::regal::{l1_radius, Counts, Planner, RegalConfig};
+use policy_advice::task::domains;
 use std::hint::black_box;
 use std::sync::Arc;
 use std::time::Duration;

@@ -5,12 +5,12 @@
 //! the rule never binds and the run is the unconstrained one; a conservative run resumes exactly.
 
 use policy_advice::learn::advisor::LocalAdvisor;
-use policy_advice::task::domains;
-use policy_advice::task::mdp::{Mdp, MdpBuilder};
 use policy_advice::learn::measures::IterationRecord;
 use policy_advice::learn::mixing::{BetaSchedule, MixingConfig, MixingRun};
-use policy_advice::task::policies::{declared_gain, Policy, PolicyKind};
 use policy_advice::learn::regal::{reward_bounds, RegalConfig, RewardModel, TieBreak};
+use policy_advice::task::domains;
+use policy_advice::task::mdp::{Mdp, MdpBuilder};
+use policy_advice::task::policies::{declared_gain, Policy, PolicyKind};
 use policy_advice::task::solver::{solve, SolveOptions};
 use std::sync::Arc;
 

@@ -8,11 +8,11 @@ mod common;
 
 use common::{ask, client_of, fingerprint, postgres, spawn_teacher, start, wait_health};
 use policy_advice::learn::advisor::Reply;
-use policy_advice::teacher::ledger::{Ledger, LedgerError, LedgerMeta, LedgerOptions};
+use policy_advice::student::remote::{RemoteAdvisor, RemoteOptions};
 use policy_advice::task::policies::PolicyKind;
+use policy_advice::teacher::ledger::{Ledger, LedgerError, LedgerMeta, LedgerOptions};
 use policy_advice::teacher::proto::v1::{BudgetRequest, DescribeRequest};
 use policy_advice::teacher::{BudgetSpec, TeacherConfig};
-use policy_advice::student::remote::{RemoteAdvisor, RemoteOptions};
 use rand::{Rng, SeedableRng};
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -199,7 +199,11 @@ async fn a_killed_replica_fails_over_without_losing_a_vote() {
     assert_eq!(status.iter().map(|s| s.answers).sum::<u64>(), 60, "30 rounds, two votes each: {status:?}");
     // The replicas' shared ledger holds exactly the 20 charges.
     let alive = (0..3).find(|&i| i != last).unwrap();
-    let b = client_of(&replicas[alive].url(), None).await.budget(BudgetRequest { student_id: "failover".into() }).await.unwrap();
+    let b = client_of(&replicas[alive].url(), None)
+        .await
+        .budget(BudgetRequest { student_id: "failover".into() })
+        .await
+        .unwrap();
     assert_eq!(b.into_inner().spent, 20);
     drop(advisor);
 }
@@ -269,7 +273,7 @@ async fn a_teacher_id_is_bound_to_its_task_policy_and_budget() {
     let l = std::sync::Arc::new(tokio::task::spawn_blocking(move || open(&u, &m, 3, o)).await.unwrap().unwrap());
     assert_eq!(l.teacher_id(), "t1");
     let out = l.charge("s", vec![(1, 0), (2, 1), (1, 1), (3, 0), (4, 0)]).await.unwrap();
-    use policy_advice::teacher::ledger::Outcome::*;
+    use policy_advice::teacher::ledger::ChargeOutcome::*;
     assert_eq!(
         out,
         vec![

@@ -5,8 +5,8 @@
 mod common;
 
 use common::{ask, fingerprint, start, wait_health, LIVE};
-use policy_advice::teacher::ledger::{FaultSwitch, Ledger, LedgerMeta, LedgerOptions};
 use policy_advice::task::policies::PolicyKind;
+use policy_advice::teacher::ledger::{FaultSwitch, Ledger, LedgerMeta, LedgerOptions};
 use policy_advice::teacher::proto::v1::{AdviseBatchRequest, AdviseRequest, BudgetRequest};
 use policy_advice::teacher::{BudgetSpec, Teacher, TeacherConfig};
 use std::sync::Arc;

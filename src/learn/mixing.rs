@@ -38,9 +38,9 @@
 use crate::learn::advisor::Advisor;
 use crate::learn::conservative::Conservative;
 use crate::learn::grand_teacher::{GrandTeacher, GrandTeacherConfig, GrandTeacherError, OfflineReport};
-use crate::task::mdp::Mdp;
 use crate::learn::measures::{ConservativeRecord, IterationRecord, Tally};
 use crate::learn::regal::{EpisodeRule, RegalConfig, RegalError, RegalLearner, TieBreak};
+use crate::task::mdp::Mdp;
 use crate::task::seeding;
 use rand::Rng;
 use rand_pcg::Pcg64;

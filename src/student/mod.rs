@@ -102,7 +102,7 @@ pub struct StudentConfig {
 
 /// What the student reports while it runs and at the end.
 #[derive(Clone, Debug, Default, Serialize)]
-pub struct Status {
+pub struct StudentStatus {
     /// The task.
     pub domain: String,
     /// The task fingerprint.
@@ -140,7 +140,7 @@ pub struct Status {
 #[derive(Clone, Debug)]
 pub struct StudentReport {
     /// The final status.
-    pub status: Status,
+    pub status: StudentStatus,
     /// The learning curve.
     pub records: Vec<IterationRecord>,
     /// The CSV written to `curve.csv`.
@@ -210,13 +210,18 @@ pub fn group_label(teachers: &[TeacherStatus]) -> String {
     parts.iter().map(|(k, n)| format!("{k}:{n}")).collect::<Vec<_>>().join(",")
 }
 
-fn status_of(exp: &Experiment, run: &MixingRun, advisor: &RemoteAdvisor, endpoint: Option<SocketAddr>) -> Status {
+fn status_of(
+    exp: &Experiment,
+    run: &MixingRun,
+    advisor: &RemoteAdvisor,
+    endpoint: Option<SocketAddr>,
+) -> StudentStatus {
     let records = run.records();
     let last = records.last();
     let steps = last.map_or(0, |r| r.cumulative_steps);
     let reward = last.map_or(0.0, |r| r.cumulative_reward);
     let gt = run.grand_teacher();
-    Status {
+    StudentStatus {
         domain: exp.mdp.name().to_string(),
         fingerprint: exp.mdp.fingerprint().to_string(),
         lambda_star: exp.lambda_star(),
@@ -251,7 +256,7 @@ fn write_curve(exp: &Experiment, run: &MixingRun, out: &Path) -> Result<String, 
 /// iteration's checkpoint is durable.
 pub async fn run<H>(config: StudentConfig, mut on_iteration: H) -> Result<StudentReport, StudentError>
 where
-    H: FnMut(&Status) + Send + 'static,
+    H: FnMut(&StudentStatus) + Send + 'static,
 {
     // Every teacher would refuse an invalid id (with tokens an empty one defers to the token).
     let id = &config.remote.student_id;

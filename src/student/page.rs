@@ -3,7 +3,7 @@
 //! fraction, the votes and each teacher's health. Plain HTML, no script: a `<meta refresh>`
 //! reloads it every two seconds until the run is done.
 
-use super::Status;
+use super::StudentStatus;
 use crate::learn::measures::IterationRecord;
 use std::fmt::Write;
 
@@ -117,7 +117,7 @@ fn curve_svg(points: &[Point], lambda_star: f64, iterations: usize) -> String {
 }
 
 /// The page for `status` with the curve `points` so far.
-pub fn render(status: &Status, points: &[Point]) -> String {
+pub fn render(status: &StudentStatus, points: &[Point]) -> String {
     let (steps, advised) = points.iter().fold((0u64, 0u64), |(s, a), p| (s + p.steps, a + p.advised_steps));
     let fraction = if steps > 0 { advised as f64 / steps as f64 } else { 0.0 };
     let last_fraction =
@@ -203,7 +203,7 @@ mod tests {
 
     #[test]
     fn page_shows_curve_lambda_votes_and_health() {
-        let status = Status {
+        let status = StudentStatus {
             domain: "grid<world>".into(),
             lambda_star: 0.5,
             iteration: 2,
@@ -225,7 +225,7 @@ mod tests {
         assert!(page.contains("0.300 (last iteration 0.100)"));
         assert!(page.contains("http-equiv=\"refresh\""));
         assert!(page.contains("data-health=\"alive\"") && page.contains("data-health=\"down\""));
-        let done = render(&Status { done: true, ..status }, &points);
+        let done = render(&StudentStatus { done: true, ..status }, &points);
         assert!(!done.contains("http-equiv=\"refresh\""));
     }
 }

@@ -291,8 +291,7 @@ pub struct TeacherStatus {
     pub last_error: Option<String>,
 }
 
-
-struct Teacher {
+struct TeacherSlot {
     client: Option<Client>,
     status: TeacherStatus,
     consecutive_failures: u32,
@@ -329,7 +328,7 @@ struct Described {
 }
 
 /// The outcome of one teacher's query within a round.
-enum Outcome {
+enum QueryOutcome {
     Answer {
         action: usize,
         charged: bool,
@@ -341,7 +340,7 @@ enum Outcome {
     Failed(String),
 }
 
-impl Teacher {
+impl TeacherSlot {
     fn verified(&mut self, d: Described) {
         self.client = Some(d.client);
         self.status.policy = Some(d.policy);
@@ -358,8 +357,8 @@ impl Teacher {
         }
     }
 
-    fn new(addr: String, discovered: bool, present: bool) -> Teacher {
-        Teacher {
+    fn new(addr: String, discovered: bool, present: bool) -> TeacherSlot {
+        TeacherSlot {
             client: None,
             status: TeacherStatus { addr, present, discovered, ..Default::default() },
             consecutive_failures: 0,
@@ -404,7 +403,7 @@ pub struct RemoteAdvisor {
     options: RemoteOptions,
     fingerprint: String,
     task: String,
-    teachers: Vec<Teacher>,
+    teachers: Vec<TeacherSlot>,
     discovery: Option<Discovered>,
     /// Per logical teacher id, the slot that answered last (asked first next round).
     preferred: HashMap<String, usize>,
@@ -454,7 +453,7 @@ impl RemoteAdvisor {
             options,
             fingerprint: fingerprint.to_string(),
             task: task.to_string(),
-            teachers: addrs.iter().map(|a| Teacher::new(a.clone(), false, true)).collect(),
+            teachers: addrs.iter().map(|a| TeacherSlot::new(a.clone(), false, true)).collect(),
             discovery: None,
             preferred: HashMap::new(),
         };
@@ -468,7 +467,7 @@ impl RemoteAdvisor {
             let first = first_answer(&spec).await?;
             for a in known {
                 if !advisor.teachers.iter().any(|t| &t.status.addr == a) {
-                    advisor.teachers.push(Teacher::new(a.clone(), true, false));
+                    advisor.teachers.push(TeacherSlot::new(a.clone(), true, false));
                 }
             }
             let (tx, rx) = watch::channel(first.clone());
@@ -550,7 +549,7 @@ impl RemoteAdvisor {
             }
             tracing::info!(teacher = %url, slot = self.teachers.len(), "new teacher discovered; it is checked before it votes");
             change.added.push(self.teachers.len());
-            self.teachers.push(Teacher::new(url, true, true));
+            self.teachers.push(TeacherSlot::new(url, true, true));
         }
         change
     }
@@ -728,7 +727,7 @@ impl RemoteAdvisor {
         state: usize,
         retries: u32,
         attempt_cell: AttemptCell,
-    ) -> impl std::future::Future<Output = (usize, Option<Described>, Outcome)> {
+    ) -> impl std::future::Future<Output = (usize, Option<Described>, QueryOutcome)> {
         let needs_describe = !self.teachers[i].status.verified;
         let describe = needs_describe.then(|| self.describe(i));
         let client = self.teachers[i].client.clone();
@@ -743,11 +742,11 @@ impl RemoteAdvisor {
             let (mut client, described) = match (describe, client) {
                 (Some(d), _) => match d.await {
                     Ok(d) => (d.client.clone(), Some(d)),
-                    Err(DescribeFailure::Fatal(e)) => return (i, None, Outcome::Refused(e.to_string())),
-                    Err(DescribeFailure::Down(m)) => return (i, None, Outcome::Failed(m)),
+                    Err(DescribeFailure::Fatal(e)) => return (i, None, QueryOutcome::Refused(e.to_string())),
+                    Err(DescribeFailure::Down(m)) => return (i, None, QueryOutcome::Failed(m)),
                 },
                 (None, Some(c)) => (c, None),
-                (None, None) => return (i, None, Outcome::Failed("not connected".into())),
+                (None, None) => return (i, None, QueryOutcome::Failed("not connected".into())),
             };
             let mut delay = backoff;
             let mut attempt = 0;
@@ -755,12 +754,12 @@ impl RemoteAdvisor {
                 match client.advise(request.clone()).await {
                     Ok(r) => {
                         let r = r.into_inner();
-                        return (i, described, Outcome::Answer { action: r.action as usize, charged: r.charged });
+                        return (i, described, QueryOutcome::Answer { action: r.action as usize, charged: r.charged });
                     }
                     Err(s) => match s.code() {
-                        Code::ResourceExhausted => return (i, described, Outcome::Exhausted),
+                        Code::ResourceExhausted => return (i, described, QueryOutcome::Exhausted),
                         code if is_refusal(code) => {
-                            return (i, described, Outcome::Refused(format!("{code}: {}", s.message())))
+                            return (i, described, QueryOutcome::Refused(format!("{code}: {}", s.message())))
                         }
                         code if attempt < retries => {
                             set_attempt(
@@ -774,7 +773,7 @@ impl RemoteAdvisor {
                             tokio::time::sleep(delay).await;
                             delay *= 2;
                         }
-                        code => return (i, described, Outcome::Failed(format!("{code}: {}", s.message()))),
+                        code => return (i, described, QueryOutcome::Failed(format!("{code}: {}", s.message()))),
                     },
                 }
             }
@@ -788,7 +787,7 @@ impl RemoteAdvisor {
         members: Vec<usize>,
         state: usize,
         cells: &[AttemptCell],
-    ) -> impl std::future::Future<Output = (usize, Option<Described>, Outcome)> {
+    ) -> impl std::future::Future<Output = (usize, Option<Described>, QueryOutcome)> {
         let n = members.len();
         let tries: Vec<_> = members
             .iter()
@@ -803,7 +802,7 @@ impl RemoteAdvisor {
             for (k, (cell, q)) in tries.into_iter().enumerate() {
                 let (i, described, outcome) = q.await;
                 match outcome {
-                    Outcome::Failed(message) if k + 1 < n => {
+                    QueryOutcome::Failed(message) if k + 1 < n => {
                         // Moved on: this replica's failure is final for the round.
                         set_attempt(
                             &cell,
@@ -819,7 +818,7 @@ impl RemoteAdvisor {
                 }
             }
             let (i, described) = last.expect("a group has at least one member");
-            (i, described, Outcome::Failed("no replica answered".into()))
+            (i, described, QueryOutcome::Failed("no replica answered".into()))
         }
     }
 
@@ -875,7 +874,7 @@ impl RemoteAdvisor {
                 self.teachers[i].verified(d);
             }
             outstanding -= 1;
-            if let Outcome::Answer { action, .. } = outcome {
+            if let QueryOutcome::Answer { action, .. } = outcome {
                 *votes.entry(action).or_default() += 1;
                 self.preferred.insert(self.teachers[i].group_key(i), i);
             }
@@ -894,9 +893,9 @@ impl RemoteAdvisor {
                 continue;
             }
             match std::mem::take(&mut *cells[i].lock().unwrap_or_else(|p| p.into_inner())) {
-                Attempt::Failed { message, settled: true } => outcomes.push((i, Outcome::Failed(message))),
+                Attempt::Failed { message, settled: true } => outcomes.push((i, QueryOutcome::Failed(message))),
                 Attempt::Failed { message, settled: false } => {
-                    outcomes.push((i, Outcome::Failed(format!("{message} (then cut short while retrying)"))))
+                    outcomes.push((i, QueryOutcome::Failed(format!("{message} (then cut short while retrying)"))))
                 }
                 Attempt::Untried if groups.iter().any(|(_, m)| m.len() > 1 && m.contains(&i)) => standby.push(i),
                 Attempt::Untried | Attempt::Trying => {}
@@ -910,26 +909,26 @@ impl RemoteAdvisor {
         for (i, outcome) in outcomes {
             let t = &mut self.teachers[i];
             replies[i] = Some(match outcome {
-                Outcome::Answer { action, charged } => {
+                QueryOutcome::Answer { action, charged } => {
                     t.status.alive = true;
                     t.status.answers += 1;
                     t.consecutive_failures = 0;
                     t.down_until = None;
                     Reply::Action { action, charged }
                 }
-                Outcome::Exhausted => {
+                QueryOutcome::Exhausted => {
                     t.status.alive = true;
                     t.status.exhausted += 1;
                     Reply::Exhausted
                 }
-                Outcome::Refused(message) => {
+                QueryOutcome::Refused(message) => {
                     tracing::warn!(teacher = %t.status.addr, %message, "teacher refused the student; it no longer votes");
                     t.status.refused = true;
                     t.status.alive = false;
                     t.status.last_error = Some(message.clone());
                     Reply::Unavailable(message)
                 }
-                Outcome::Failed(message) => {
+                QueryOutcome::Failed(message) => {
                     self.failed(i, message.clone());
                     Reply::Unavailable(message)
                 }

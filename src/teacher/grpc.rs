@@ -5,7 +5,7 @@ use super::auth::{authenticate, authorize};
 use super::error::AdviceError;
 use super::metrics::Rpc;
 use super::Inner;
-use crate::teacher::ledger::{Outcome, Peek, Pending};
+use crate::teacher::ledger::{ChargeOutcome, Peek, Pending};
 use crate::teacher::proto::v1::{
     advise_result, teacher_server::Teacher, AdviseBatchRequest, AdviseBatchResponse, AdviseError, AdviseRequest,
     AdviseResponse, AdviseResult, BudgetRequest, BudgetResponse, DescribeRequest, DescribeResponse,
@@ -98,13 +98,15 @@ impl Inner {
         };
     }
 
-    fn outcome(&self, student: &str, state: u64, o: Outcome) -> Result<AdviseResponse, AdviceError> {
+    fn outcome(&self, student: &str, state: u64, o: ChargeOutcome) -> Result<AdviseResponse, AdviceError> {
         match o {
-            Outcome::Charged { action, left } => Ok(AdviseResponse { state, action, budget_left: left, charged: true }),
-            Outcome::Recorded { action, left } => {
+            ChargeOutcome::Charged { action, left } => {
+                Ok(AdviseResponse { state, action, budget_left: left, charged: true })
+            }
+            ChargeOutcome::Recorded { action, left } => {
                 Ok(AdviseResponse { state, action, budget_left: left, charged: false })
             }
-            Outcome::Exhausted { budget, spent } => {
+            ChargeOutcome::Exhausted { budget, spent } => {
                 Err(AdviceError::BudgetExhausted { student: student.to_string(), budget, spent })
             }
         }

@@ -4,8 +4,8 @@
 //! line per CSV, lambda* as a reference line.
 
 use super::{invalid, EvalError};
-use crate::learn::measures::mean_and_se;
 use crate::lab::plot::{render, Panel, Series};
+use crate::learn::measures::mean_and_se;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 

@@ -6,7 +6,7 @@
 //!   recorded with the action the teacher gave; asking the same pair again returns the recorded
 //!   action and costs nothing (so a retry after a lost reply never double-charges).
 //! * A student's budget is spent when it holds `budget` records; a new pair is then refused
-//!   ([`Outcome::Exhausted`]), while recorded pairs are still answered.
+//!   ([`ChargeOutcome::Exhausted`]), while recorded pairs are still answered.
 //! * A charge is **durable before its caller hears of it**: [`Ledger::charge`] resolves only after
 //!   the write transaction holding the record has been committed with
 //!   [`redb::Durability::Immediate`] (data and header fsync'ed).
@@ -290,7 +290,7 @@ pub struct LedgerMeta {
 
 /// The answer to one charge request.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Outcome {
+pub enum ChargeOutcome {
     /// A new record: one unit was spent.
     Charged {
         /// The recorded action.
@@ -333,11 +333,11 @@ pub enum Peek {
 
 /// A queued charge job (see [`Ledger::submit`]).
 #[derive(Debug)]
-pub struct Pending(oneshot::Receiver<Result<Vec<Outcome>, LedgerError>>);
+pub struct Pending(oneshot::Receiver<Result<Vec<ChargeOutcome>, LedgerError>>);
 
 impl Pending {
     /// The outcomes, once they are durable.
-    pub async fn wait(self) -> Result<Vec<Outcome>, LedgerError> {
+    pub async fn wait(self) -> Result<Vec<ChargeOutcome>, LedgerError> {
         self.0.await.map_err(|_| LedgerError::Closed)?
     }
 }
@@ -367,7 +367,7 @@ struct Job {
     student: String,
     /// (state, action to record if the pair is new).
     items: Vec<(u64, u32)>,
-    reply: oneshot::Sender<Result<Vec<Outcome>, LedgerError>>,
+    reply: oneshot::Sender<Result<Vec<ChargeOutcome>, LedgerError>>,
 }
 
 enum Message {
@@ -656,7 +656,7 @@ impl Ledger {
     /// Charge `student` for each `(state, action)` in order: a new pair is recorded with `action`
     /// while the budget lasts, a recorded pair returns its recorded action. Resolves after the
     /// records are durable. One call is decided as a unit (no other job's charges interleave).
-    pub async fn charge(&self, student: &str, items: Vec<(u64, u32)>) -> Result<Vec<Outcome>, LedgerError> {
+    pub async fn charge(&self, student: &str, items: Vec<(u64, u32)>) -> Result<Vec<ChargeOutcome>, LedgerError> {
         self.submit(student, items).await?.wait().await
     }
 
@@ -850,14 +850,14 @@ fn writer_loop(
                         .and_then(|r| r.actions.get(&state).copied())
                         .or_else(|| pending.get(&(job.student.as_str(), state)).copied());
                     let outcome = match recorded {
-                        Some(action) => Outcome::Recorded { action, left: budget.saturating_sub(spent) },
+                        Some(action) => ChargeOutcome::Recorded { action, left: budget.saturating_sub(spent) },
                         None if spent < budget => {
                             pending.insert((job.student.as_str(), state), action);
                             pending_spent.insert(job.student.as_str(), extra + 1);
                             new_records.push((next_seq + new_records.len() as u64, job.student.clone(), state, action));
-                            Outcome::Charged { action, left: budget - spent - 1 }
+                            ChargeOutcome::Charged { action, left: budget - spent - 1 }
                         }
-                        None => Outcome::Exhausted { budget, spent },
+                        None => ChargeOutcome::Exhausted { budget, spent },
                     };
                     outcomes.push(outcome);
                 }
@@ -953,11 +953,11 @@ mod tests {
             assert_eq!(
                 out,
                 vec![
-                    Outcome::Charged { action: 1, left: 2 },
-                    Outcome::Recorded { action: 1, left: 2 },
-                    Outcome::Charged { action: 0, left: 1 },
-                    Outcome::Charged { action: 1, left: 0 },
-                    Outcome::Exhausted { budget: 3, spent: 3 },
+                    ChargeOutcome::Charged { action: 1, left: 2 },
+                    ChargeOutcome::Recorded { action: 1, left: 2 },
+                    ChargeOutcome::Charged { action: 0, left: 1 },
+                    ChargeOutcome::Charged { action: 1, left: 0 },
+                    ChargeOutcome::Exhausted { budget: 3, spent: 3 },
                 ]
             );
             assert_eq!(l.peek("s1", 5), Peek::Recorded { action: 1, spent: 3 });
@@ -969,7 +969,7 @@ mod tests {
         assert_eq!(l.spent("s1"), 3);
         assert_eq!(l.peek("s1", 7), Peek::Recorded { action: 1, spent: 3 });
         let out = l.charge("s1", vec![(6, 1)]).await.unwrap();
-        assert_eq!(out, vec![Outcome::Recorded { action: 0, left: 0 }]);
+        assert_eq!(out, vec![ChargeOutcome::Recorded { action: 0, left: 0 }]);
         l.close_async().await;
 
         let other = LedgerMeta { fingerprint: "fp".into(), policy: "worst".into() };
@@ -988,7 +988,7 @@ mod tests {
                 let mut charged = 0;
                 for s in 0..4u64 {
                     for o in l.charge("s", vec![((c * 4 + s) % 40, 0)]).await.unwrap() {
-                        charged += matches!(o, Outcome::Charged { .. }) as u64;
+                        charged += matches!(o, ChargeOutcome::Charged { .. }) as u64;
                     }
                 }
                 charged

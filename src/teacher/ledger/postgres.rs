@@ -57,7 +57,9 @@
 //! probes the database every [`LedgerOptions::retry_interval`]; while idle it probes as often,
 //! so that a database that went away is noticed without traffic.
 
-use super::{cap, Index, Job, Ledger, LedgerError, LedgerMeta, LedgerOptions, LedgerStats, Message, Outcome, Shared};
+use super::{
+    cap, ChargeOutcome, Index, Job, Ledger, LedgerError, LedgerMeta, LedgerOptions, LedgerStats, Message, Shared,
+};
 use deadpool_postgres::{Manager, ManagerConfig, Pool, RecyclingMethod, Runtime};
 use std::collections::{BTreeSet, HashMap};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -374,7 +376,7 @@ impl From<tokio_postgres::Error> for Failure {
 /// What one committed batch decided: per job its outcomes; per student its spent after it;
 /// every pair recorded (new or found).
 struct Decided {
-    outcomes: Vec<Vec<Outcome>>,
+    outcomes: Vec<Vec<ChargeOutcome>>,
     spent: HashMap<String, u64>,
     recorded: Vec<(String, u64, u32)>,
     new_records: usize,
@@ -431,18 +433,18 @@ async fn charge_batch(client: &mut deadpool_postgres::Object, teacher: &str, job
         let mut out = Vec::with_capacity(job.items.len());
         for &(state, action) in &job.items {
             let o = match known.get(&(job.student.clone(), state)) {
-                Some(&action) => Outcome::Recorded { action, left: budget.saturating_sub(*s) },
+                Some(&action) => ChargeOutcome::Recorded { action, left: budget.saturating_sub(*s) },
                 None if *s < budget => {
                     known.insert((job.student.clone(), state), action);
                     new_students.push(job.student.clone());
                     new_states.push(state as i64);
                     new_actions.push(action as i64);
                     *s += 1;
-                    Outcome::Charged { action, left: budget - *s }
+                    ChargeOutcome::Charged { action, left: budget - *s }
                 }
-                None => Outcome::Exhausted { budget, spent: *s },
+                None => ChargeOutcome::Exhausted { budget, spent: *s },
             };
-            if let Outcome::Recorded { action, .. } | Outcome::Charged { action, .. } = o {
+            if let ChargeOutcome::Recorded { action, .. } | ChargeOutcome::Charged { action, .. } = o {
                 recorded.push((job.student.clone(), state, action));
             }
             out.push(o);

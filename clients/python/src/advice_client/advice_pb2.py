@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16\x61\x64vice/v1/advice.proto\x12\tadvice.v1\"\x11\n\x0f\x44\x65scribeRequest\"\xc1\x01\n\x10\x44\x65scribeResponse\x12\x13\n\x0b\x66ingerprint\x18\x01 \x01(\t\x12\x0c\n\x04task\x18\x02 \x01(\t\x12\x0e\n\x06states\x18\x03 \x01(\x04\x12\x0f\n\x07\x61\x63tions\x18\x04 \x01(\r\x12\x0e\n\x06policy\x18\x05 \x01(\t\x12\x16\n\x0e\x64\x65\x66\x61ult_budget\x18\x06 \x01(\x04\x12\x14\n\x0c\x61\x63tion_names\x18\x07 \x03(\t\x12\x17\n\x0ftokens_required\x18\x08 \x01(\x08\x12\x12\n\nteacher_id\x18\t \x01(\t\"G\n\rAdviseRequest\x12\x12\n\nstudent_id\x18\x01 \x01(\t\x12\x13\n\x0b\x66ingerprint\x18\x02 \x01(\t\x12\r\n\x05state\x18\x03 \x01(\x04\"U\n\x0e\x41\x64viseResponse\x12\r\n\x05state\x18\x01 \x01(\x04\x12\x0e\n\x06\x61\x63tion\x18\x02 \x01(\r\x12\x13\n\x0b\x62udget_left\x18\x03 \x01(\x04\x12\x0f\n\x07\x63harged\x18\x04 \x01(\x08\"M\n\x12\x41\x64viseBatchRequest\x12\x12\n\nstudent_id\x18\x01 \x01(\t\x12\x13\n\x0b\x66ingerprint\x18\x02 \x01(\t\x12\x0e\n\x06states\x18\x03 \x03(\x04\";\n\x0b\x41\x64viseError\x12\x0c\n\x04\x63ode\x18\x01 \x01(\x05\x12\x0f\n\x07message\x18\x02 \x01(\t\x12\r\n\x05state\x18\x03 \x01(\x04\"n\n\x0c\x41\x64viseResult\x12+\n\x06\x61\x64vice\x18\x01 \x01(\x0b\x32\x19.advice.v1.AdviseResponseH\x00\x12\'\n\x05\x65rror\x18\x02 \x01(\x0b\x32\x16.advice.v1.AdviseErrorH\x00\x42\x08\n\x06result\"e\n\x13\x41\x64viseBatchResponse\x12(\n\x07results\x18\x01 \x03(\x0b\x32\x17.advice.v1.AdviseResult\x12\x13\n\x0b\x62udget_left\x18\x02 \x01(\x04\x12\x0f\n\x07\x63harged\x18\x03 \x01(\x04\"#\n\rBudgetRequest\x12\x12\n\nstudent_id\x18\x01 \x01(\t\"P\n\x0e\x42udgetResponse\x12\x12\n\nstudent_id\x18\x01 \x01(\t\x12\r\n\x05spent\x18\x02 \x01(\x04\x12\x0c\n\x04left\x18\x03 \x01(\x04\x12\r\n\x05total\x18\x04 \x01(\x04\x32\xe1\x02\n\x07Teacher\x12\x43\n\x08\x44\x65scribe\x12\x1a.advice.v1.DescribeRequest\x1a\x1b.advice.v1.DescribeResponse\x12=\n\x06\x41\x64vise\x12\x18.advice.v1.AdviseRequest\x1a\x19.advice.v1.AdviseResponse\x12L\n\x0b\x41\x64viseBatch\x12\x1d.advice.v1.AdviseBatchRequest\x1a\x1e.advice.v1.AdviseBatchResponse\x12\x45\n\x0c\x41\x64viseStream\x12\x18.advice.v1.AdviseRequest\x1a\x17.advice.v1.AdviseResult(\x01\x30\x01\x12=\n\x06\x42udget\x12\x18.advice.v1.BudgetRequest\x1a\x19.advice.v1.BudgetResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16\x61\x64vice/v1/advice.proto\x12\tadvice.v1\"\x11\n\x0f\x44\x65scribeRequest\"\xeb\x01\n\x10\x44\x65scribeResponse\x12\x13\n\x0b\x66ingerprint\x18\x01 \x01(\t\x12\x0c\n\x04task\x18\x02 \x01(\t\x12\x0e\n\x06states\x18\x03 \x01(\x04\x12\x0f\n\x07\x61\x63tions\x18\x04 \x01(\r\x12\x0e\n\x06policy\x18\x05 \x01(\t\x12\x16\n\x0e\x64\x65\x66\x61ult_budget\x18\x06 \x01(\x04\x12\x14\n\x0c\x61\x63tion_names\x18\x07 \x03(\t\x12\x17\n\x0ftokens_required\x18\x08 \x01(\x08\x12\x12\n\nteacher_id\x18\t \x01(\t\x12\x18\n\x0bpolicy_gain\x18\n \x01(\x01H\x00\x88\x01\x01\x42\x0e\n\x0c_policy_gain\"G\n\rAdviseRequest\x12\x12\n\nstudent_id\x18\x01 \x01(\t\x12\x13\n\x0b\x66ingerprint\x18\x02 \x01(\t\x12\r\n\x05state\x18\x03 \x01(\x04\"U\n\x0e\x41\x64viseResponse\x12\r\n\x05state\x18\x01 \x01(\x04\x12\x0e\n\x06\x61\x63tion\x18\x02 \x01(\r\x12\x13\n\x0b\x62udget_left\x18\x03 \x01(\x04\x12\x0f\n\x07\x63harged\x18\x04 \x01(\x08\"M\n\x12\x41\x64viseBatchRequest\x12\x12\n\nstudent_id\x18\x01 \x01(\t\x12\x13\n\x0b\x66ingerprint\x18\x02 \x01(\t\x12\x0e\n\x06states\x18\x03 \x03(\x04\";\n\x0b\x41\x64viseError\x12\x0c\n\x04\x63ode\x18\x01 \x01(\x05\x12\x0f\n\x07message\x18\x02 \x01(\t\x12\r\n\x05state\x18\x03 \x01(\x04\"n\n\x0c\x41\x64viseResult\x12+\n\x06\x61\x64vice\x18\x01 \x01(\x0b\x32\x19.advice.v1.AdviseResponseH\x00\x12\'\n\x05\x65rror\x18\x02 \x01(\x0b\x32\x16.advice.v1.AdviseErrorH\x00\x42\x08\n\x06result\"e\n\x13\x41\x64viseBatchResponse\x12(\n\x07results\x18\x01 \x03(\x0b\x32\x17.advice.v1.AdviseResult\x12\x13\n\x0b\x62udget_left\x18\x02 \x01(\x04\x12\x0f\n\x07\x63harged\x18\x03 \x01(\x04\"#\n\rBudgetRequest\x12\x12\n\nstudent_id\x18\x01 \x01(\t\"P\n\x0e\x42udgetResponse\x12\x12\n\nstudent_id\x18\x01 \x01(\t\x12\r\n\x05spent\x18\x02 \x01(\x04\x12\x0c\n\x04left\x18\x03 \x01(\x04\x12\r\n\x05total\x18\x04 \x01(\x04\x32\xe1\x02\n\x07Teacher\x12\x43\n\x08\x44\x65scribe\x12\x1a.advice.v1.DescribeRequest\x1a\x1b.advice.v1.DescribeResponse\x12=\n\x06\x41\x64vise\x12\x18.advice.v1.AdviseRequest\x1a\x19.advice.v1.AdviseResponse\x12L\n\x0b\x41\x64viseBatch\x12\x1d.advice.v1.AdviseBatchRequest\x1a\x1e.advice.v1.AdviseBatchResponse\x12\x45\n\x0c\x41\x64viseStream\x12\x18.advice.v1.AdviseRequest\x1a\x17.advice.v1.AdviseResult(\x01\x30\x01\x12=\n\x06\x42udget\x12\x18.advice.v1.BudgetRequest\x1a\x19.advice.v1.BudgetResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -34,23 +34,23 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_DESCRIBEREQUEST']._serialized_start=37
   _globals['_DESCRIBEREQUEST']._serialized_end=54
   _globals['_DESCRIBERESPONSE']._serialized_start=57
-  _globals['_DESCRIBERESPONSE']._serialized_end=250
-  _globals['_ADVISEREQUEST']._serialized_start=252
-  _globals['_ADVISEREQUEST']._serialized_end=323
-  _globals['_ADVISERESPONSE']._serialized_start=325
-  _globals['_ADVISERESPONSE']._serialized_end=410
-  _globals['_ADVISEBATCHREQUEST']._serialized_start=412
-  _globals['_ADVISEBATCHREQUEST']._serialized_end=489
-  _globals['_ADVISEERROR']._serialized_start=491
-  _globals['_ADVISEERROR']._serialized_end=550
-  _globals['_ADVISERESULT']._serialized_start=552
-  _globals['_ADVISERESULT']._serialized_end=662
-  _globals['_ADVISEBATCHRESPONSE']._serialized_start=664
-  _globals['_ADVISEBATCHRESPONSE']._serialized_end=765
-  _globals['_BUDGETREQUEST']._serialized_start=767
-  _globals['_BUDGETREQUEST']._serialized_end=802
-  _globals['_BUDGETRESPONSE']._serialized_start=804
-  _globals['_BUDGETRESPONSE']._serialized_end=884
-  _globals['_TEACHER']._serialized_start=887
-  _globals['_TEACHER']._serialized_end=1240
+  _globals['_DESCRIBERESPONSE']._serialized_end=292
+  _globals['_ADVISEREQUEST']._serialized_start=294
+  _globals['_ADVISEREQUEST']._serialized_end=365
+  _globals['_ADVISERESPONSE']._serialized_start=367
+  _globals['_ADVISERESPONSE']._serialized_end=452
+  _globals['_ADVISEBATCHREQUEST']._serialized_start=454
+  _globals['_ADVISEBATCHREQUEST']._serialized_end=531
+  _globals['_ADVISEERROR']._serialized_start=533
+  _globals['_ADVISEERROR']._serialized_end=592
+  _globals['_ADVISERESULT']._serialized_start=594
+  _globals['_ADVISERESULT']._serialized_end=704
+  _globals['_ADVISEBATCHRESPONSE']._serialized_start=706
+  _globals['_ADVISEBATCHRESPONSE']._serialized_end=807
+  _globals['_BUDGETREQUEST']._serialized_start=809
+  _globals['_BUDGETREQUEST']._serialized_end=844
+  _globals['_BUDGETRESPONSE']._serialized_start=846
+  _globals['_BUDGETRESPONSE']._serialized_end=926
+  _globals['_TEACHER']._serialized_start=929
+  _globals['_TEACHER']._serialized_end=1282
 # @@protoc_insertion_point(module_scope)
