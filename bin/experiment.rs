@@ -72,7 +72,7 @@ enum Command {
     Policy {
         #[command(flatten)]
         task: TaskArgs,
-        /// optimal, worst, random[:<seed>], epsilon:<e>[:<seed>] or file:<path>.
+        /// optimal, worst, random or random:SEED, epsilon:E or epsilon:E:SEED, or file:PATH.
         #[arg(long, default_value = "optimal")]
         kind: String,
         /// Output file (default: standard output).
@@ -323,7 +323,7 @@ struct DemoArgs {
     /// Number of teacher servers.
     #[arg(long, default_value_t = 10)]
     teachers: usize,
-    /// The teachers' policy: optimal, worst, random:<seed>, epsilon:<e>, file:<path>.
+    /// The teachers' policy: optimal, worst, random:SEED, epsilon:E, file:PATH.
     #[arg(long, default_value = "optimal")]
     policy: String,
     /// Trials (one student each).

@@ -70,7 +70,7 @@ struct RunCommand {
     /// Most teachers --teachers-dns may add over a run (every address ever seen keeps a slot).
     #[arg(long, default_value_t = 256, value_name = "N")]
     max_teachers: usize,
-    /// ours (the mixing loop) or reuse:<psi> (probabilistic policy reuse).
+    /// ours (the mixing loop) or reuse:PSI (probabilistic policy reuse).
     #[arg(long, default_value = "ours")]
     method: String,
     /// Seed of every random choice of the run.

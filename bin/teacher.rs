@@ -82,7 +82,7 @@ struct ServeArgs {
     /// The task: combination-lock[:n=10], grid-world[:map=FILE,p=0.8], block-dude or mdp:FILE.json. Required.
     #[arg(long, env = "TEACHER_DOMAIN", value_name = "SPEC")]
     domain: Option<String>,
-    /// The policy: optimal, worst, random:SEED, epsilon:E[:SEED] or file:PATH [default: optimal].
+    /// The policy: optimal, worst, random:SEED, epsilon:E or epsilon:E:SEED, or file:PATH (default: optimal).
     #[arg(long, env = "TEACHER_POLICY", value_name = "KIND")]
     policy: Option<PolicyKind>,
     /// Address to listen on; port 0 picks a free port (the bound address is printed) [default: 127.0.0.1:50051].
@@ -100,7 +100,7 @@ struct ServeArgs {
     /// Each student's budget: a number of charged queries, or `states` for |S| [default: states].
     #[arg(long, env = "TEACHER_BUDGET", value_name = "N|states")]
     budget: Option<BudgetSpec>,
-    /// TOML file mapping bearer tokens to student ids ([tokens] "TOKEN" = "STUDENT"); when given, every call
+    /// TOML file mapping bearer tokens to student ids (`[tokens]` then `"TOKEN" = "STUDENT"`); when given, every call
     /// needs `authorization: Bearer TOKEN` and the student id comes from the token.
     #[arg(long, env = "TEACHER_TOKENS", value_name = "FILE")]
     tokens: Option<PathBuf>,

@@ -25,13 +25,13 @@ pub fn write(text: &str) {
     }
 }
 
-/// `print!` through [`write`].
+/// `print!` through [`write()`].
 #[macro_export]
 macro_rules! out {
     ($($arg:tt)*) => { $crate::stdout::write(&format!($($arg)*)) };
 }
 
-/// `println!` through [`write`].
+/// `println!` through [`write()`].
 #[macro_export]
 macro_rules! outln {
     () => { $crate::stdout::write("\n") };

@@ -18,7 +18,7 @@ pub struct PlotArgs {
     /// Legend of each CSV, in order (default: method, teachers and learner of its first row).
     #[arg(long = "label")]
     pub labels: Vec<String>,
-    /// Output stem: writes <out>.svg and <out>.png.
+    /// Output stem: writes OUT.svg and OUT.png.
     #[arg(long)]
     pub out: PathBuf,
     /// Figure title.

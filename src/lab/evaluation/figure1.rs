@@ -89,7 +89,7 @@ pub struct Figure1Options {
     pub groups: Vec<String>,
     /// The tie rules the mixing loop runs under, one set of settings each (default: both).
     pub ties: Vec<TieBreak>,
-    /// The student's own learner (`regal`, `rmax:<m>`), for the mixing loop and REGAL.C alone.
+    /// The student's own learner (`regal`, `rmax:M`), for the mixing loop and REGAL.C alone.
     pub learner: String,
     /// Conservative advice at this level for the mixing loop's settings.
     pub conservative: Option<f64>,
@@ -219,7 +219,7 @@ pub struct Figure1Args {
     /// REGAL.C's tie rules for the mixing loop, one set of settings each.
     #[arg(long, value_enum, value_delimiter = ',', default_values = ["advice", "least-tried"])]
     pub ties: Vec<TieBreak>,
-    /// The student's own learner: regal, rmax:<m> or tsde (see `experiment run --help`).
+    /// The student's own learner: regal, rmax:M or tsde (see `experiment run --help`).
     #[arg(long, default_value = "regal")]
     pub learner: String,
     /// Conservative advice at level alpha for the mixing loop (see `experiment run --help`).

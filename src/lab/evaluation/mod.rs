@@ -105,7 +105,7 @@ pub struct TrialOptions {
     /// REGAL.C's tie rule in the mixing loop: advice or least-tried (see `experiment run --help`).
     #[arg(long, value_enum, default_value_t = crate::learn::regal::TieBreak::Advice)]
     pub ties: crate::learn::regal::TieBreak,
-    /// The student's own learner: regal, rmax:<m> or tsde (see `experiment run --help`).
+    /// The student's own learner: regal, rmax:M or tsde (see `experiment run --help`).
     #[arg(long, default_value = "regal")]
     pub learner: String,
     /// Conservative advice at level alpha for the mixing loop (see `experiment run --help`).
@@ -158,7 +158,7 @@ impl TrialOptions {
 }
 
 /// The conservative level of a setting: `alpha` for the methods that follow a grand teacher
-/// (ours, reuse:<psi>), none for the others.
+/// (ours, reuse:PSI), none for the others.
 pub fn conservative_for(method: &str, alpha: Option<f64>) -> Option<f64> {
     alpha.filter(|_| method == "ours" || method.starts_with("reuse:"))
 }

@@ -56,7 +56,7 @@ pub struct SweepOptions {
     /// This shard, `i/n` with 0 <= i < n.
     #[arg(long, default_value = "0/1")]
     pub shard: String,
-    /// Output CSV (default: sweep.csv, or sweep-shard-<i>-of-<n>.csv when sharded).
+    /// Output CSV (default: sweep.csv, or sweep-shard-I-of-N.csv when sharded).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Trials in parallel within a point.
@@ -203,7 +203,7 @@ pub fn run(o: &SweepOptions, command: &str) -> Result<PathBuf, EvalError> {
     Ok(path)
 }
 
-/// The manifest beside a sweep CSV: `<stem>.manifest.json`.
+/// The manifest beside a sweep CSV: `STEM.manifest.json`.
 pub fn manifest_path(csv: &Path) -> PathBuf {
     csv.with_extension("manifest.json")
 }

@@ -57,7 +57,7 @@ pub struct TransferOptions {
     /// Target task (domain spec).
     #[arg(long)]
     pub target: String,
-    /// The source policy, built on the source task: optimal, worst, random:<seed>, file:<path>.
+    /// The source policy, built on the source task: optimal, worst, random:SEED, file:PATH.
     #[arg(long, default_value = "optimal")]
     pub policy: String,
     /// Copies of the source policy teaching on the target.

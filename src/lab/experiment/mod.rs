@@ -86,7 +86,7 @@ fn invalid(field: &'static str, message: impl Into<String>) -> ExperimentError {
 /// `student run` so that both take the same flags with the same defaults.
 #[derive(clap::Args, Clone, Debug, serde::Serialize)]
 pub struct LearnerArgs {
-    /// beta schedule: exp:<p>, linear:<k>, const:<b>, list:<b1>,<b2>,..., none.
+    /// beta schedule: exp:P, linear:K, const:B, list:B1,B2,..., none.
     #[arg(long, default_value = "exp:0.5")]
     pub beta: String,
     /// per-step or per-iteration mixing.
@@ -110,7 +110,7 @@ pub struct LearnerArgs {
     /// REGAL.C's stopping tolerance on sp(u_n+1 - u_n) (rescaled rewards): `ucrl` (1/sqrt(t)) or a number.
     #[arg(long, default_value = "ucrl")]
     pub epsilon: String,
-    /// Tie rule of the vote: lowest, first-teacher, random:<seed>.
+    /// Tie rule of the vote: lowest, first-teacher, random:SEED.
     #[arg(long, default_value = "lowest")]
     pub tie: String,
     /// Votes needed for advice.
@@ -127,7 +127,7 @@ pub struct LearnerArgs {
     /// earlier rule; pi_hat_1 uniform). REGAL.C alone always uses least-tried.
     #[arg(long, value_enum, default_value_t = TieBreak::Advice)]
     pub ties: TieBreak,
-    /// The student's own learner: regal (REGAL.C, the paper's), rmax:<m> (R-max with
+    /// The student's own learner: regal (REGAL.C, the paper's), rmax:M (R-max with
     /// known-ness threshold m) or tsde (posterior sampling with dynamic episodes, Dirichlet(1/|S|)
     /// prior, seeded by the trial). It is also the learner of REGAL.C alone (`--method regal`) and of
     /// the advising baselines.
@@ -151,7 +151,7 @@ pub struct RunArgs {
     /// Teacher group: optimal:10, worst:10, random:10, or a mixture like optimal:3,worst:7.
     #[arg(long, default_value = "optimal:10")]
     pub teachers: String,
-    /// ours | regal | rlpa | reuse:<psi> | optimal | early | importance:<t> | mistake[:<t>].
+    /// ours | regal | rlpa | reuse:PSI | optimal | early | importance:T | mistake or mistake:T.
     #[arg(long, default_value = "ours")]
     pub method: String,
     /// Number of trials.
@@ -166,7 +166,7 @@ pub struct RunArgs {
     /// Budget per teacher: `states` (|S|) or a number.
     #[arg(long, default_value = "states")]
     pub budget: String,
-    /// online, or offline[:<max-steps>] (Algorithm 2 first).
+    /// online, offline or offline:MAX-STEPS (Algorithm 2 first).
     #[arg(long = "grand-teacher", default_value = "online")]
     pub grand_teacher: String,
     /// Write one row per trial and iteration here.
@@ -380,12 +380,12 @@ impl Experiment {
         }
     }
 
-    /// The method's own learner (`regal`, `rmax:<m>`), none for methods that do not learn.
+    /// The method's own learner (`regal`, `rmax:M`), none for methods that do not learn.
     pub fn learner(&self) -> Option<Optimism> {
         self.tie_rule().map(|_| self.mixing.regal.optimism)
     }
 
-    /// The learner column of the CSV: the method's own learner, with `+conservative:<alpha>`
+    /// The learner column of the CSV: the method's own learner, with `+conservative:ALPHA`
     /// when the mixing loop is conservative; none for methods that do not learn.
     pub fn learner_label(&self) -> Option<String> {
         let l = self.learner()?.to_string();
