@@ -57,7 +57,7 @@ async fn grpc_result_equals_in_process_result() {
     let args = learner("grid-world", 11);
     // Without early close every teacher votes in every round, exactly as in-process.
     let report =
-        student::run(config(args.clone(), &teachers.urls(), &dir.path().join("exact"), false), |_| {}).await.unwrap();
+        student::run(config(args.clone(), teachers.urls(), &dir.path().join("exact"), false), |_| {}).await.unwrap();
     let exp = Experiment::from_args(&args).unwrap();
     let local = exp.run_trial(0).unwrap();
     assert_eq!(report.csv, to_csv(&exp, std::slice::from_ref(&local)), "gRPC and in-process runs differ");
@@ -66,7 +66,7 @@ async fn grpc_result_equals_in_process_result() {
         assert!(dir.path().join("exact").join(f).exists(), "{f} missing");
     }
     // With early close (the default) the vote is the same, so the rewards are too.
-    let early = student::run(config(args, &teachers.urls(), &dir.path().join("early"), true), |_| {}).await.unwrap();
+    let early = student::run(config(args, teachers.urls(), &dir.path().join("early"), true), |_| {}).await.unwrap();
     let rewards =
         |r: &[policy_advice::learn::measures::IterationRecord]| r.iter().map(|x| x.total_reward).collect::<Vec<_>>();
     assert_eq!(rewards(&early.records), rewards(&local));
@@ -130,7 +130,7 @@ async fn budget_exhaustion_mid_run_is_reported() {
     let dir = tempfile::tempdir().unwrap();
     let teachers = start_teachers(3, "grid-world", PolicyKind::Optimal, BudgetSpec::Fixed(5), dir.path()).await;
     let report =
-        student::run(config(learner("grid-world", 3), &teachers.urls(), &dir.path().join("out"), false), |_| {})
+        student::run(config(learner("grid-world", 3), teachers.urls(), &dir.path().join("out"), false), |_| {})
             .await
             .unwrap();
     assert_eq!(report.records.len(), 6);
@@ -279,7 +279,7 @@ async fn killed_student_resumes_to_identical_output() {
 async fn status_endpoint_reports_progress() {
     let dir = tempfile::tempdir().unwrap();
     let teachers = start_teachers(2, "combination-lock", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
-    let mut cfg = config(learner("combination-lock", 5), &teachers.urls(), &dir.path().join("out"), true);
+    let mut cfg = config(learner("combination-lock", 5), teachers.urls(), &dir.path().join("out"), true);
     cfg.status = Some("127.0.0.1:0".parse().unwrap());
     let seen = Arc::new(Mutex::new(None));
     let s2 = Arc::clone(&seen);
@@ -342,7 +342,7 @@ async fn an_empty_student_id_is_refused_up_front() {
     let dir = tempfile::tempdir().unwrap();
     let teachers = start_teachers(1, "combination-lock", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
     for id in ["", "a\u{7}b"] {
-        let mut cfg = config(learner("combination-lock", 5), &teachers.urls(), &dir.path().join("out"), true);
+        let mut cfg = config(learner("combination-lock", 5), teachers.urls(), &dir.path().join("out"), true);
         cfg.remote.student_id = id.into();
         let e = student::run(cfg, |_| {}).await.expect_err("refused");
         assert!(matches!(e, StudentError::StudentId(_)), "{e}");
@@ -365,13 +365,13 @@ async fn an_edited_checkpoint_is_refused_on_resume() {
     let out = dir.path().join("out");
     let mut args = learner("combination-lock", 5);
     args.learner.iterations = 2;
-    student::run(config(args.clone(), &teachers.urls(), &out, true), |_| {}).await.unwrap();
+    student::run(config(args.clone(), teachers.urls(), &out, true), |_| {}).await.unwrap();
     let path = out.join("checkpoint.json");
     let text = std::fs::read_to_string(&path).unwrap();
     let at = text.rfind("\"state\":").unwrap() + "\"state\":".len();
     let end = at + text[at..].find(',').unwrap();
     std::fs::write(&path, format!("{}1000000{}", &text[..at], &text[end..])).unwrap();
-    let mut cfg = config(args, &teachers.urls(), &out, true);
+    let mut cfg = config(args, teachers.urls(), &out, true);
     cfg.resume = true;
     let e = student::run(cfg, |_| {}).await.expect_err("an edited checkpoint is refused").to_string();
     assert!(e.contains("checkpoint.json") && e.contains("checksum"), "{e}");

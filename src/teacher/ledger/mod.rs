@@ -763,6 +763,27 @@ fn stored_teacher_id(db: &Database, shown: &str, file: &Path) -> Result<String, 
     Ok(id)
 }
 
+/// One group commit's jobs: `first` and whatever else is queued, up to `max_batch` items; a
+/// `Stop` among them sets `stop` (the jobs before it are still committed).
+fn take_batch(first: Message, rx: &mut mpsc::Receiver<Message>, max_batch: usize, stop: &mut bool) -> Vec<Job> {
+    let mut jobs = Vec::new();
+    let mut n_items = 0;
+    let mut next = Some(first);
+    while let Some(message) = next.take() {
+        match message {
+            Message::Stop => *stop = true,
+            Message::Charge(job) => {
+                n_items += job.items.len();
+                jobs.push(job);
+            }
+        }
+        if !*stop && n_items < max_batch {
+            next = rx.try_recv().ok();
+        }
+    }
+    jobs
+}
+
 fn writer_loop(
     db: Database,
     shared: Arc<Shared>,
@@ -809,25 +830,7 @@ fn writer_loop(
                 Err(mpsc::error::TryRecvError::Disconnected) => break,
             }
         };
-        let mut jobs = Vec::new();
-        let mut n_items = 0;
-        match first {
-            Message::Stop => stop = true,
-            Message::Charge(job) => {
-                n_items += job.items.len();
-                jobs.push(job);
-            }
-        }
-        while !stop && n_items < max_batch {
-            match rx.try_recv() {
-                Ok(Message::Charge(job)) => {
-                    n_items += job.items.len();
-                    jobs.push(job);
-                }
-                Ok(Message::Stop) => stop = true,
-                Err(_) => break,
-            }
-        }
+        let jobs = take_batch(first, &mut rx, max_batch, &mut stop);
         if jobs.is_empty() {
             continue;
         }

@@ -58,7 +58,8 @@
 //! so that a database that went away is noticed without traffic.
 
 use super::{
-    cap, ChargeOutcome, Index, Job, Ledger, LedgerError, LedgerMeta, LedgerOptions, LedgerStats, Message, Shared,
+    cap, take_batch, ChargeOutcome, Index, Job, Ledger, LedgerError, LedgerMeta, LedgerOptions, LedgerStats, Message,
+    Shared,
 };
 use deadpool_postgres::{Manager, ManagerConfig, Pool, RecyclingMethod, Runtime};
 use std::collections::{BTreeSet, HashMap};
@@ -541,25 +542,7 @@ async fn writer_loop(
                 continue;
             }
         };
-        let mut jobs = Vec::new();
-        let mut n_items = 0;
-        match first {
-            Message::Stop => stop = true,
-            Message::Charge(job) => {
-                n_items += job.items.len();
-                jobs.push(job);
-            }
-        }
-        while !stop && n_items < max_batch {
-            match rx.try_recv() {
-                Ok(Message::Charge(job)) => {
-                    n_items += job.items.len();
-                    jobs.push(job);
-                }
-                Ok(Message::Stop) => stop = true,
-                Err(_) => break,
-            }
-        }
+        let jobs = take_batch(first, &mut rx, max_batch, &mut stop);
         if jobs.is_empty() {
             continue;
         }
