@@ -1,7 +1,8 @@
 //! policy-advice: reinforcement learning with advice from multiple teachers, after Zhan,
 //! Bou Ammar & Taylor (IJCAI 2016), built as a networked service.
 //!
-//! The crate is layered; each layer uses only the ones above it in this list:
+//! The crate is layered; each layer uses only the ones above it in this list (one exception:
+//! [`student`] takes its run settings from [`lab::experiment`]):
 //! * [`task`]: the task world: MDPs, the three domains, the exact solver, teacher policies, seeds;
 //! * [`learn`]: the grand teacher, REGAL.C and the other learners, the mixing loop, baselines, measures;
 //! * [`teacher`]: the teacher service: the `advice.v1` protocol, the durable ledger, the gRPC server;
