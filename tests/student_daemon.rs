@@ -1,19 +1,28 @@
 //! The student daemon against real teacher servers on loopback: same result as in-process,
 //! teachers killed mid-run, all teachers down, a wrong fingerprint, budgets running out, and a
-//! student killed with SIGKILL and resumed to byte-identical output.
+//! student killed with SIGKILL and resumed to byte-identical output; the persistent
+//! `AdviseStream` a round's queries go over.
 
 use policy_advice::lab::experiment::csv::to_csv;
 use policy_advice::lab::experiment::{Experiment, RunArgs};
-use policy_advice::student::remote::{RemoteError, RemoteOptions};
+use policy_advice::learn::advisor::Reply;
+use policy_advice::student::remote::{RemoteAdvisor, RemoteError, RemoteOptions};
 use policy_advice::student::{self, StudentConfig, StudentError};
 use policy_advice::task::policies::PolicyKind;
 use policy_advice::teacher::harness::{TeacherLaunch, TeacherPool, TeacherProcess};
+use policy_advice::teacher::proto::v1::teacher_server::{Teacher, TeacherServer};
+use policy_advice::teacher::proto::v1::{
+    advise_result, AdviseBatchRequest, AdviseBatchResponse, AdviseError, AdviseRequest, AdviseResponse, AdviseResult,
+    BudgetRequest, BudgetResponse, DescribeRequest, DescribeResponse,
+};
 use policy_advice::teacher::{BudgetSpec, TeacherConfig};
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
+use tonic::{Request, Response, Status, Streaming};
 
 fn learner(domain: &str, seed: u64) -> RunArgs {
     let mut args = RunArgs::for_domain(domain);
@@ -375,5 +384,186 @@ async fn an_edited_checkpoint_is_refused_on_resume() {
     cfg.resume = true;
     let e = student::run(cfg, |_| {}).await.expect_err("an edited checkpoint is refused").to_string();
     assert!(e.contains("checkpoint.json") && e.contains("checksum"), "{e}");
+    teachers.stop().await.unwrap();
+}
+
+/// Every reply a round counts is that teacher's recorded action for that very state, although
+/// rounds close early: the slower teachers' results of a round arrive on their persistent
+/// `AdviseStream` after the round has moved on, and the next query must read past them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cut_short_queries_never_answer_a_later_state() {
+    let dir = tempfile::tempdir().unwrap();
+    let domain = "random-mdp:states=200,actions=4,successors=5,seed=3";
+    let policies = (0..7).map(|i| if i < 4 { PolicyKind::Optimal } else { PolicyKind::Random { seed: i } });
+    let configs: Vec<TeacherConfig> = policies
+        .enumerate()
+        .map(|(i, p)| TeacherConfig::new(domain, p, dir.path().join(format!("t{i}.redb"))))
+        .collect();
+    let teachers = TeacherPool::start(configs).await.unwrap();
+    let mdp = policy_advice::task::domains::load(domain).unwrap();
+    let options = RemoteOptions {
+        student_id: "early".into(),
+        deadline: Duration::from_secs(5),
+        early_close: true,
+        ..RemoteOptions::default()
+    };
+    let mut advisor = RemoteAdvisor::connect(teachers.urls(), mdp.name(), mdp.fingerprint(), options).await.unwrap();
+    let mut rounds = Vec::new();
+    for state in 0..mdp.n_states() {
+        rounds.push(advisor.ask_round(state).await);
+    }
+    let cut_short = rounds.iter().flatten().filter(|r| !matches!(r, Reply::Action { .. })).count();
+    assert!(cut_short > 0, "early close cut no query short: the test shows nothing");
+    // One stream per teacher for the whole run: no result was ever taken for another state.
+    assert!(advisor.status().iter().all(|t| t.failures == 0 && t.alive && t.streams == 1), "{:?}", advisor.status());
+    for (i, url) in teachers.urls().iter().enumerate() {
+        let mut c = policy_advice::teacher::client::teacher_client(
+            policy_advice::teacher::client::connect(url, None).await.unwrap(),
+            None,
+        )
+        .unwrap();
+        for (state, replies) in rounds.iter().enumerate() {
+            if let Reply::Action { action, .. } = replies[i] {
+                let req = AdviseRequest {
+                    student_id: "early".into(),
+                    fingerprint: mdp.fingerprint().into(),
+                    state: state as u64,
+                };
+                let recorded = c.advise(req).await.unwrap().into_inner();
+                assert_eq!(recorded.action as usize, action, "teacher {i}, state {state}");
+                assert!(!recorded.charged, "teacher {i}, state {state}: the round's query was charged");
+            }
+        }
+    }
+    drop(advisor);
+    teachers.stop().await.unwrap();
+}
+
+/// How [`Proxy`] serves `AdviseStream`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum StreamMode {
+    /// Every query forwarded, the stream kept open.
+    Forward,
+    /// One query answered, then the stream ends (as a teacher's idle timeout or restart ends it).
+    OneAnswer,
+    /// UNIMPLEMENTED, as from a teacher that predates the stream.
+    Unimplemented,
+}
+
+/// A real gRPC server in front of a teacher: forwards `Describe` and `Advise` to it and serves
+/// `AdviseStream` as `mode` says, counting the streams opened and the unary calls.
+struct Proxy {
+    upstream: policy_advice::teacher::client::Client,
+    mode: StreamMode,
+    streams: Arc<AtomicUsize>,
+    unary: Arc<AtomicUsize>,
+}
+
+type ResultStream = std::pin::Pin<Box<dyn tokio_stream::Stream<Item = Result<AdviseResult, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Teacher for Proxy {
+    async fn describe(&self, r: Request<DescribeRequest>) -> Result<Response<DescribeResponse>, Status> {
+        self.upstream.clone().describe(r.into_inner()).await
+    }
+
+    async fn advise(&self, r: Request<AdviseRequest>) -> Result<Response<AdviseResponse>, Status> {
+        self.unary.fetch_add(1, Ordering::SeqCst);
+        self.upstream.clone().advise(r.into_inner()).await
+    }
+
+    async fn advise_batch(&self, _: Request<AdviseBatchRequest>) -> Result<Response<AdviseBatchResponse>, Status> {
+        Err(Status::unimplemented("proxy"))
+    }
+
+    type AdviseStreamStream = ResultStream;
+
+    async fn advise_stream(&self, r: Request<Streaming<AdviseRequest>>) -> Result<Response<ResultStream>, Status> {
+        self.streams.fetch_add(1, Ordering::SeqCst);
+        if self.mode == StreamMode::Unimplemented {
+            return Err(Status::unimplemented("this teacher has no AdviseStream"));
+        }
+        let (mut incoming, upstream, mode) = (r.into_inner(), self.upstream.clone(), self.mode);
+        let results = async_stream_of(move |tx| async move {
+            while let Ok(Some(req)) = incoming.message().await {
+                let state = req.state;
+                let result = match upstream.clone().advise(req).await {
+                    Ok(a) => advise_result::Result::Advice(a.into_inner()),
+                    Err(s) => advise_result::Result::Error(AdviseError {
+                        code: s.code() as i32,
+                        message: s.message().into(),
+                        state,
+                    }),
+                };
+                if tx.send(Ok(AdviseResult { result: Some(result) })).await.is_err() || mode == StreamMode::OneAnswer {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(results))
+    }
+
+    async fn budget(&self, _: Request<BudgetRequest>) -> Result<Response<BudgetResponse>, Status> {
+        Err(Status::unimplemented("proxy"))
+    }
+}
+
+/// The results `produce` sends, as a response stream (it runs as a task of its own).
+fn async_stream_of<F, Fut>(produce: F) -> ResultStream
+where
+    F: FnOnce(tokio::sync::mpsc::Sender<Result<AdviseResult, Status>>) -> Fut,
+    Fut: std::future::Future<Output = ()> + Send + 'static,
+{
+    let (tx, rx) = tokio::sync::mpsc::channel(16);
+    tokio::spawn(produce(tx));
+    Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
+}
+
+/// A stream the teacher ended is replaced by a fresh one within the same query (no failure, no
+/// lost vote), and a teacher without `AdviseStream` is asked by unary `Advise` from then on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn closed_streams_are_reopened_and_old_teachers_are_asked_by_unary_advise() {
+    let dir = tempfile::tempdir().unwrap();
+    let teachers = start_teachers(1, "grid-world", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
+    let mdp = policy_advice::task::domains::load("grid-world").unwrap();
+    let rounds = 5;
+    for (mode, want) in
+        [(StreamMode::Forward, (1, 0)), (StreamMode::OneAnswer, (rounds, 0)), (StreamMode::Unimplemented, (1, rounds))]
+    {
+        let upstream = policy_advice::teacher::client::teacher_client(
+            policy_advice::teacher::client::connect(&teachers.urls()[0], None).await.unwrap(),
+            None,
+        )
+        .unwrap();
+        let (streams, unary) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
+        let proxy = Proxy { upstream, mode, streams: Arc::clone(&streams), unary: Arc::clone(&unary) };
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let url = format!("http://{}", listener.local_addr().unwrap());
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let server = tokio::spawn(
+            tonic::transport::Server::builder()
+                .add_service(TeacherServer::new(proxy))
+                .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), async move {
+                    drop(stopped.await)
+                }),
+        );
+        let options = RemoteOptions {
+            student_id: format!("{mode:?}"),
+            deadline: Duration::from_secs(5),
+            ..RemoteOptions::default()
+        };
+        let mut advisor = RemoteAdvisor::connect(&[url], mdp.name(), mdp.fingerprint(), options).await.unwrap();
+        for state in 0..rounds {
+            let replies = advisor.ask_round(state).await;
+            assert!(matches!(replies[0], Reply::Action { charged: true, .. }), "{mode:?}, state {state}: {replies:?}");
+        }
+        let s = &advisor.status()[0];
+        assert_eq!((s.answers, s.failures), (rounds as u64, 0), "{mode:?}: {s:?}");
+        assert_eq!(s.streams as usize, if mode == StreamMode::Unimplemented { 0 } else { want.0 }, "{mode:?}: {s:?}");
+        assert_eq!((streams.load(Ordering::SeqCst), unary.load(Ordering::SeqCst)), want, "{mode:?}: (streams, unary)");
+        drop(advisor);
+        stop.send(()).unwrap();
+        server.await.unwrap().unwrap();
+    }
     teachers.stop().await.unwrap();
 }

@@ -4,7 +4,7 @@
 //! the student's task; a mismatch is an error naming the teacher. A teacher that is down at
 //! start-up is verified the first time it answers. Each round (one state) asks every teacher
 //! at once and closes when the majority is certain (the leading action has more votes than the
-//! runner-up could still reach) or the per-round deadline passes; stragglers are cancelled.
+//! runner-up could still reach) or the per-round deadline passes; stragglers' replies are dropped.
 //! Transport failures (UNAVAILABLE, CANCELLED and UNKNOWN from a dropped connection, INTERNAL,
 //! DEADLINE_EXCEEDED) are retried with exponential backoff within the round; RESOURCE_EXHAUSTED
 //! (for this round) and refusals (FAILED_PRECONDITION, INVALID_ARGUMENT, authentication,
@@ -45,11 +45,13 @@
 //! older than the field) makes the address a teacher of its own, as before.
 //!
 //! The parts: `discovery.rs` (resolving a name to teachers and applying each answer),
-//! `health.rs` (describing and verifying teachers, cooling down failing ones) and `round.rs`
-//! (one state asked of every teacher, the vote's early close).
+//! `health.rs` (describing and verifying teachers, cooling down failing ones), `link.rs` (one
+//! persistent `AdviseStream` per teacher, which carries the queries) and `round.rs` (one state
+//! asked of every teacher, the vote's early close).
 
 mod discovery;
 mod health;
+mod link;
 mod round;
 
 pub use discovery::{Discovery, Reconciled, Resolve, ResolveFuture, SystemResolver, MIN_DNS_INTERVAL};
@@ -185,12 +187,17 @@ pub struct TeacherStatus {
     pub absent: u64,
     /// Rounds in which another replica of the same logical teacher was asked instead.
     pub standby: u64,
+    /// `AdviseStream`s opened to it: one carries every query until the teacher ends it (its
+    /// idle timeout, a restart), a failure, or too many unread results; 0 for a teacher asked
+    /// by unary `Advise` (it has no stream).
+    pub streams: u64,
     /// Last error seen, if any.
     pub last_error: Option<String>,
 }
 
 struct TeacherSlot {
     client: Option<Client>,
+    link: link::LinkCell,
     status: TeacherStatus,
     consecutive_failures: u32,
     down_until: Option<Instant>,
@@ -216,6 +223,7 @@ impl TeacherSlot {
     fn new(addr: String, discovered: bool, present: bool) -> TeacherSlot {
         TeacherSlot {
             client: None,
+            link: Default::default(),
             status: TeacherStatus { addr, present, discovered, ..Default::default() },
             consecutive_failures: 0,
             down_until: None,

@@ -58,6 +58,7 @@ impl RemoteAdvisor {
         let needs_describe = !self.teachers[i].status.verified;
         let describe = needs_describe.then(|| self.describe(i));
         let client = self.teachers[i].client.clone();
+        let link = Arc::clone(&self.teachers[i].link);
         let request = AdviseRequest {
             student_id: self.options.student_id.clone(),
             fingerprint: self.fingerprint.clone(),
@@ -75,12 +76,12 @@ impl RemoteAdvisor {
                 (None, Some(c)) => (c, None),
                 (None, None) => return (i, None, QueryOutcome::Failed("not connected".into())),
             };
+            let mut link = link.lock().await;
             let mut delay = backoff;
             let mut attempt = 0;
             loop {
-                match client.advise(request.clone()).await {
+                match link.ask(&mut client, request.clone()).await {
                     Ok(r) => {
-                        let r = r.into_inner();
                         return (i, described, QueryOutcome::Answer { action: r.action as usize, charged: r.charged });
                     }
                     Err(s) => match s.code() {
@@ -226,6 +227,12 @@ impl RemoteAdvisor {
                 }
                 Attempt::Untried if groups.iter().any(|(_, m)| m.len() > 1 && m.contains(&i)) => standby.push(i),
                 Attempt::Untried | Attempt::Trying => {}
+            }
+        }
+        for &i in &asked {
+            let t = &mut self.teachers[i];
+            if let Ok(link) = t.link.try_lock() {
+                t.status.streams = link.opened;
             }
         }
         for i in standby {
