@@ -51,7 +51,8 @@ async fn fanout_and_memory_measure_real_teachers() {
     })
     .await
     .unwrap();
-    assert_eq!(f.rows.len(), 8, "2 teacher counts x early close off/on x charged/uncharged");
+    assert_eq!(f.rows.len(), 16, "2 teacher counts x stream/unary x early close off/on x charged/uncharged");
+    assert_eq!(f.rows.iter().filter(|r| r.unary).count(), 8);
     for r in &f.rows {
         assert_eq!(r.latency.n, 20);
         // Without early close every teacher answers every round (a 5 s deadline on loopback).

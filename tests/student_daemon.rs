@@ -520,16 +520,21 @@ where
 }
 
 /// A stream the teacher ended is replaced by a fresh one within the same query (no failure, no
-/// lost vote), and a teacher without `AdviseStream` is asked by unary `Advise` from then on.
+/// lost vote), a teacher without `AdviseStream` is asked by unary `Advise` from then on, and
+/// `unary` asks every teacher that way.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn closed_streams_are_reopened_and_old_teachers_are_asked_by_unary_advise() {
     let dir = tempfile::tempdir().unwrap();
     let teachers = start_teachers(1, "grid-world", PolicyKind::Optimal, BudgetSpec::States, dir.path()).await;
     let mdp = policy_advice::task::domains::load("grid-world").unwrap();
     let rounds = 5;
-    for (mode, want) in
-        [(StreamMode::Forward, (1, 0)), (StreamMode::OneAnswer, (rounds, 0)), (StreamMode::Unimplemented, (1, rounds))]
-    {
+    // (how the teacher serves AdviseStream, the student's `unary`, (streams opened, unary calls))
+    for (mode, unary_only, want) in [
+        (StreamMode::Forward, false, (1, 0)),
+        (StreamMode::OneAnswer, false, (rounds, 0)),
+        (StreamMode::Unimplemented, false, (1, rounds)),
+        (StreamMode::Forward, true, (0, rounds)),
+    ] {
         let upstream = policy_advice::teacher::client::teacher_client(
             policy_advice::teacher::client::connect(&teachers.urls()[0], None).await.unwrap(),
             None,
@@ -548,8 +553,9 @@ async fn closed_streams_are_reopened_and_old_teachers_are_asked_by_unary_advise(
                 }),
         );
         let options = RemoteOptions {
-            student_id: format!("{mode:?}"),
+            student_id: format!("{mode:?}-{unary_only}"),
             deadline: Duration::from_secs(5),
+            unary: unary_only,
             ..RemoteOptions::default()
         };
         let mut advisor = RemoteAdvisor::connect(&[url], mdp.name(), mdp.fingerprint(), options).await.unwrap();
@@ -560,6 +566,7 @@ async fn closed_streams_are_reopened_and_old_teachers_are_asked_by_unary_advise(
         let s = &advisor.status()[0];
         assert_eq!((s.answers, s.failures), (rounds as u64, 0), "{mode:?}: {s:?}");
         assert_eq!(s.streams as usize, if mode == StreamMode::Unimplemented { 0 } else { want.0 }, "{mode:?}: {s:?}");
+        assert_eq!(s.streams == 0, unary.load(Ordering::SeqCst) == rounds, "{mode:?}: {s:?}");
         assert_eq!((streams.load(Ordering::SeqCst), unary.load(Ordering::SeqCst)), want, "{mode:?}: (streams, unary)");
         drop(advisor);
         stop.send(()).unwrap();

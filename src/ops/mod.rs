@@ -2,7 +2,8 @@
 //! `teacher` and `student` binaries (child processes on loopback):
 //!
 //! * [`fanout`]: one student's round latency (a round of [`RemoteAdvisor`]'s `ask_all`: one
-//!   state asked of every teacher at once) with 1 teacher against 10, charged and uncharged;
+//!   state asked of every teacher at once) with 1 teacher against 10, charged and uncharged, over
+//!   the student's persistent `AdviseStream`s and over unary `Advise` calls;
 //! * [`memory`]: the resident memory of a teacher holding many students' ledgers, before and
 //!   after a restart (which reloads the ledger into memory);
 //! * [`soak`]: teachers and students restarted at random for a bounded time, then the ledgers
@@ -107,6 +108,8 @@ pub struct FanoutRow {
     pub charged: bool,
     /// Whether the round closed as soon as the vote was certain.
     pub early_close: bool,
+    /// Whether the queries were unary `Advise` calls (else messages on persistent `AdviseStream`s).
+    pub unary: bool,
     /// Round latency.
     pub latency: Latency,
     /// Rounds in which not every teacher voted.
@@ -132,8 +135,9 @@ impl fmt::Display for FanoutReport {
         for r in &self.rows {
             writeln!(
                 f,
-                "  {:>3} teachers  {:<9} early close {:<3}  n={:<5} p50 {:>8.1} us  p99 {:>8.1} us  mean {:>8.1} us  max {:>9.1} us  rounds without every vote {}",
+                "  {:>3} teachers  {:<6} {:<9} early close {:<3}  n={:<5} p50 {:>8.1} us  p99 {:>8.1} us  mean {:>8.1} us  max {:>9.1} us  rounds without every vote {}",
                 r.teachers,
+                if r.unary { "unary" } else { "stream" },
                 if r.charged { "charged" } else { "uncharged" },
                 if r.early_close { "on" } else { "off" },
                 r.latency.n,
@@ -148,8 +152,8 @@ impl fmt::Display for FanoutReport {
     }
 }
 
-/// Time one student's rounds against 1 and N teacher processes: for each count, with early close
-/// off and on, `rounds` charged rounds (fresh states of a fresh student) then the same states
+/// Time one student's rounds against 1 and N teacher processes: for each count, over streams
+/// and over unary calls, with early close off and on, `rounds` charged rounds (fresh states of a fresh student) then the same states
 /// again (free re-asks).
 pub async fn fanout(opts: &FanoutOptions) -> Result<FanoutReport, LoadError> {
     let mdp = crate::task::domains::load(&opts.domain).map_err(|e| LoadError::Invalid(format!("domain: {e}")))?;
@@ -163,11 +167,12 @@ pub async fn fanout(opts: &FanoutOptions) -> Result<FanoutReport, LoadError> {
     let urls: Vec<String> = procs.iter().map(TeacherProcess::url).collect();
     let mut rows = Vec::new();
     for &n in &opts.teachers {
-        for early_close in [false, true] {
+        for (unary, early_close) in [(false, false), (false, true), (true, false), (true, true)] {
             let options = RemoteOptions {
-                student_id: format!("fanout-{}-{n}-{early_close}", std::process::id()),
+                student_id: format!("fanout-{}-{n}-{early_close}-{unary}", std::process::id()),
                 deadline: opts.deadline,
                 early_close,
+                unary,
                 ..RemoteOptions::default()
             };
             let mut advisor = RemoteAdvisor::connect(&urls[..n], mdp.name(), mdp.fingerprint(), options).await?;
@@ -188,6 +193,7 @@ pub async fn fanout(opts: &FanoutOptions) -> Result<FanoutReport, LoadError> {
                     teachers: n,
                     charged,
                     early_close,
+                    unary,
                     latency: Latency::of(&mut samples),
                     incomplete,
                 });

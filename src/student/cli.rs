@@ -147,6 +147,10 @@ pub struct RunCommand {
     /// Wait for every reply (up to the deadline) even when the vote is already decided.
     #[arg(long)]
     pub no_early_close: bool,
+    /// Ask each query by a unary Advise call instead of over one persistent AdviseStream per
+    /// teacher (for a path that cannot carry a bidirectional stream; slower).
+    #[arg(long)]
+    pub unary: bool,
     /// Serve GET /status (JSON) and GET /status.html (a live page) on this address, for example 127.0.0.1:7070.
     #[arg(long, value_name = "ADDR")]
     pub status: Option<SocketAddr>,
@@ -214,6 +218,7 @@ impl RunCommand {
                 deadline: Duration::from_millis(self.deadline_ms),
                 retries: self.retries,
                 early_close: !self.no_early_close,
+                unary: self.unary,
                 discovery,
                 ..RemoteOptions::default()
             },

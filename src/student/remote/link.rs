@@ -42,9 +42,15 @@ struct Open {
 struct Broken(Status);
 
 impl Link {
-    /// `request`'s answer, or the status unary `Advise` would have returned.
-    pub(super) async fn ask(&mut self, client: &mut Client, request: AdviseRequest) -> Result<AdviseResponse, Status> {
-        if !self.unary {
+    /// `request`'s answer, or the status unary `Advise` would have returned; by unary `Advise`
+    /// if `unary`.
+    pub(super) async fn ask(
+        &mut self,
+        client: &mut Client,
+        request: AdviseRequest,
+        unary: bool,
+    ) -> Result<AdviseResponse, Status> {
+        if !unary && !self.unary {
             let reused = self.open.is_some();
             match self.ask_stream(client, request.clone()).await {
                 Ok(r) => return r,

@@ -88,6 +88,8 @@ pub struct RemoteOptions {
     pub early_close: bool,
     /// Votes the grand teacher needs for advice: a round never closes early below it.
     pub quorum: usize,
+    /// Ask by unary `Advise` only, instead of over one persistent `AdviseStream` per teacher.
+    pub unary: bool,
     /// Find the teachers by resolving a name instead of (or besides) a fixed list.
     pub discovery: Option<Discovery>,
 }
@@ -103,6 +105,7 @@ impl Default for RemoteOptions {
             backoff: Duration::from_millis(20),
             early_close: true,
             quorum: 1,
+            unary: false,
             discovery: None,
         }
     }

@@ -65,6 +65,7 @@ impl RemoteAdvisor {
             state: state as u64,
         };
         let backoff = self.options.backoff;
+        let unary = self.options.unary;
         async move {
             set_attempt(&attempt_cell, Attempt::Trying);
             let (mut client, described) = match (describe, client) {
@@ -80,7 +81,7 @@ impl RemoteAdvisor {
             let mut delay = backoff;
             let mut attempt = 0;
             loop {
-                match link.ask(&mut client, request.clone()).await {
+                match link.ask(&mut client, request.clone(), unary).await {
                     Ok(r) => {
                         return (i, described, QueryOutcome::Answer { action: r.action as usize, charged: r.charged });
                     }
