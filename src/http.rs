@@ -1,13 +1,12 @@
 //! The small read-only HTTP endpoints of the processes (a teacher's Prometheus `/metrics`, a
 //! student's `/status` pages): [`serve`] runs an axum router with a plain-text 404 for unknown
-//! paths and a bounded graceful shutdown; [`fetch`] and [`get`] are a tiny client for tests and
-//! the CLI (one request per connection, bounded in size and time).
+//! paths and a bounded graceful shutdown; [`fetch`] and [`get`] are a small client over hyper's
+//! for tests and tools (one request per connection, bounded in size and time).
 
 use std::future::{Future, IntoFuture};
 use std::io;
 use std::net::SocketAddr;
 use std::time::Duration;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpListener;
 
 /// After the shutdown signal, how long open connections may take to finish their request.
@@ -49,8 +48,6 @@ where
     }
 }
 
-/// Longest response head [`fetch`] reads.
-const MAX_HEAD: usize = 16 * 1024;
 /// Longest response body [`fetch`] reads.
 const MAX_BODY: usize = 16 << 20;
 /// How long [`fetch`] waits for a whole response.
@@ -71,8 +68,8 @@ fn bad(what: String) -> io::Error {
     io::Error::new(io::ErrorKind::InvalidData, what)
 }
 
-/// `GET http://addr/path` with `Connection: close`: the body is read by its `Content-Length`
-/// (to the end of the stream when there is none), at most 16 MiB, all within [`CLIENT_TIMEOUT`].
+/// `GET http://addr/path` with `Connection: close` (hyper's HTTP/1 client): at most 16 MiB of
+/// body, all within [`CLIENT_TIMEOUT`].
 pub async fn fetch(addr: SocketAddr, path: &str) -> io::Result<Response> {
     let url = format!("http://{addr}{path}");
     match tokio::time::timeout(CLIENT_TIMEOUT, fetch_unbounded(addr, path)).await {
@@ -84,76 +81,31 @@ pub async fn fetch(addr: SocketAddr, path: &str) -> io::Result<Response> {
 }
 
 async fn fetch_unbounded(addr: SocketAddr, path: &str) -> io::Result<Response> {
-    let mut stream = tokio::net::TcpStream::connect(addr).await?;
-    let request = format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n");
-    stream.write_all(request.as_bytes()).await?;
-    let mut buf = Vec::with_capacity(4096);
-    let mut chunk = [0u8; 8192];
-    let head_end = loop {
-        if let Some(i) = buf.windows(4).position(|w| w == b"\r\n\r\n") {
-            break i;
-        }
-        if buf.len() > MAX_HEAD {
-            return Err(bad(format!("response head longer than {MAX_HEAD} bytes")));
-        }
-        let n = stream.read(&mut chunk).await?;
-        if n == 0 {
-            return Err(io::Error::new(
-                io::ErrorKind::UnexpectedEof,
-                "connection closed before the response head ended",
-            ));
-        }
-        buf.extend_from_slice(&chunk[..n]);
+    use http_body_util::BodyExt;
+    let stream = tokio::net::TcpStream::connect(addr).await?;
+    let (mut sender, connection) =
+        hyper::client::conn::http1::handshake(hyper_util::rt::TokioIo::new(stream)).await.map_err(io::Error::other)?;
+    let request = axum::http::Request::get(path)
+        .header(axum::http::header::HOST, addr.to_string())
+        .header(axum::http::header::CONNECTION, "close")
+        .body(http_body_util::Empty::<axum::body::Bytes>::new())
+        .map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, format!("path {path:?}: {e}")))?;
+    let exchange = async {
+        let response = sender.send_request(request).await.map_err(io::Error::other)?;
+        let status = response.status().as_u16();
+        let content_type =
+            response.headers().get(axum::http::header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).map(str::to_string);
+        let body = http_body_util::Limited::new(response.into_body(), MAX_BODY)
+            .collect()
+            .await
+            .map_err(|e| bad(format!("body: {e} (at most {MAX_BODY} bytes are read)")))?
+            .to_bytes();
+        let body = String::from_utf8(body.to_vec()).map_err(|_| bad("body is not UTF-8".into()))?;
+        Ok(Response { status, content_type, body })
     };
-    let head = std::str::from_utf8(&buf[..head_end]).map_err(|_| bad("response head is not UTF-8".into()))?;
-    let mut lines = head.split("\r\n");
-    let status_line = lines.next().unwrap_or_default();
-    let status = status_line
-        .strip_prefix("HTTP/1.")
-        .and_then(|s| s.split_whitespace().nth(1))
-        .and_then(|c| c.parse::<u16>().ok())
-        .ok_or_else(|| bad(format!("not an HTTP/1 response: {:?}", crate::text::truncate(status_line, 80))))?;
-    let (mut length, mut content_type) = (None, None);
-    for line in lines {
-        let Some((name, value)) = line.split_once(':') else { continue };
-        let value = value.trim();
-        if name.eq_ignore_ascii_case("content-length") {
-            let n = value.parse::<usize>().map_err(|_| bad(format!("Content-Length {value:?} is not a number")))?;
-            if n > MAX_BODY {
-                return Err(bad(format!("body of {n} bytes, at most {MAX_BODY} are read")));
-            }
-            length = Some(n);
-        } else if name.eq_ignore_ascii_case("content-type") {
-            content_type = Some(value.to_string());
-        } else if name.eq_ignore_ascii_case("transfer-encoding") {
-            return Err(bad(format!("Transfer-Encoding {value:?} is not supported")));
-        }
-    }
-    let mut body = buf.split_off(head_end + 4);
-    loop {
-        if length.is_some_and(|n| body.len() >= n) {
-            break;
-        }
-        if body.len() > MAX_BODY {
-            return Err(bad(format!("body longer than {MAX_BODY} bytes")));
-        }
-        let n = stream.read(&mut chunk).await?;
-        if n == 0 {
-            if let Some(n) = length {
-                return Err(io::Error::new(
-                    io::ErrorKind::UnexpectedEof,
-                    format!("connection closed after {} of {n} body bytes", body.len()),
-                ));
-            }
-            break;
-        }
-        body.extend_from_slice(&chunk[..n]);
-    }
-    if let Some(n) = length {
-        body.truncate(n);
-    }
-    let body = String::from_utf8(body).map_err(|_| bad("body is not UTF-8".into()))?;
-    Ok(Response { status, content_type, body })
+    // The connection is driven beside the exchange; it ends when the server closes it.
+    let (response, _) = tokio::join!(exchange, connection);
+    response
 }
 
 /// The body of `GET http://addr/path` (see [`fetch`]); any status but 200 is an error.
@@ -168,12 +120,15 @@ pub async fn get(addr: SocketAddr, path: &str) -> io::Result<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
     #[tokio::test]
     async fn routes_404_keep_alive_and_graceful_shutdown() {
         let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
-        let router = axum::Router::new().route("/hi", axum::routing::get(|| async { "hello" }));
+        let router = axum::Router::new()
+            .route("/hi", axum::routing::get(|| async { "hello" }))
+            .route("/big", axum::routing::get(|| async { "x".repeat(MAX_BODY + 1) }));
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
         let server = tokio::spawn(serve(listener, router, async move {
             let _ = rx.await;
@@ -182,6 +137,8 @@ mod tests {
         let r = fetch(addr, "/nope").await.unwrap();
         assert_eq!((r.status, r.body.as_str()), (404, "not found: /nope\n"));
         assert!(get(addr, "/nope").await.unwrap_err().to_string().contains("status 404"));
+        let e = fetch(addr, "/big").await.unwrap_err().to_string();
+        assert!(e.contains("GET http://") && e.contains("at most 16777216 bytes"), "{e}");
 
         // A client that keeps its connection alive (HTTP/1.1 without `Connection: close`) and
         // sends nothing more does not hold the shutdown up.
