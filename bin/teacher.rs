@@ -23,6 +23,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Health(args) => Ok(process::runtime(None)?.block_on(cli::health(&args))?),
         #[cfg(feature = "ops")]
         Command::Bench(args) => Ok(policy_advice::ops::cli::bench(&args)?),
+        #[cfg(feature = "ops")]
+        Command::BenchFloors(args) => Ok(policy_advice::ops::cli::bench_floors(&args)?),
     }
 }
 

@@ -58,6 +58,19 @@ fn current_thread() -> Result<tokio::runtime::Runtime, OpsCliError> {
     Ok(crate::process::runtime(Some(1))?)
 }
 
+/// `teacher bench-floors` (hidden): the floors `teacher bench` starts as a process of its own.
+#[derive(Args)]
+pub struct BenchFloorsArgs {
+    /// Worker threads of the floors' runtime.
+    #[arg(long, default_value_t = 1)]
+    pub server_threads: usize,
+}
+
+/// `teacher bench-floors`: serve the floors until stdin closes.
+pub fn bench_floors(args: &BenchFloorsArgs) -> Result<(), OpsCliError> {
+    Ok(floor::serve(args.server_threads)?)
+}
+
 #[derive(Args)]
 pub struct BenchArgs {
     /// Benchmark this (token-less) teacher instead of starting one.
@@ -253,7 +266,11 @@ pub fn bench(args: &BenchArgs) -> Result<(), OpsCliError> {
                 rounds: args.floor_rounds,
                 server_threads: args.server_threads,
             };
-            Some(floor::measure(&addr, child.as_ref().map(|c| c.process.pid), &floor_opts))
+            Some(
+                std::env::current_exe()
+                    .map_err(|source| bench::BenchError::Io { what: "locating the teacher binary", source })
+                    .and_then(|exe| floor::measure(&exe, &addr, child.as_ref().map(|c| c.process.pid), &floor_opts)),
+            )
         }
         _ => None,
     };

@@ -2,8 +2,10 @@
 //! with the teacher's proto answering `Advise` with a constant reply, and a bare TCP echo of a
 //! 32-byte message. Sequential round trips over one connection each, interleaved in rounds so
 //! that a change of machine load hits all three alike, once unpinned and once pinned (every
-//! thread of the client, the floors and the teacher on one CPU). The teacher's latency is then a
-//! ratio to what tonic and TCP themselves cost on this machine, not a machine-dependent figure.
+//! thread of the client, the floors and the teacher on one CPU). The floors run in a process of
+//! their own (`teacher bench-floors`, [`serve`]), as the teacher does, so that a pinned call
+//! switches processes alike on all three. The teacher's latency is then a ratio to what tonic
+//! and TCP themselves cost on this machine, not a machine-dependent figure.
 
 use crate::ops::bench::{BenchError, Latency};
 use crate::teacher::client::{connect, teacher_client, Client};
@@ -101,6 +103,76 @@ struct Servers {
     runtime: tokio::runtime::Runtime,
     tonic: String,
     tcp: std::net::SocketAddr,
+}
+
+/// The line [`serve`] prints once both floors listen: `floors <tonic url> <tcp addr>`.
+const READY: &str = "floors";
+
+/// `teacher bench-floors`: serve both floors on `threads` worker threads, print
+/// `floors <tonic url> <tcp addr>` on stdout, and stop when stdin closes.
+pub fn serve(threads: usize) -> Result<(), BenchError> {
+    use std::io::{BufRead, Write};
+    let servers = Servers::start(threads)?;
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "{READY} {} {}", servers.tonic, servers.tcp)
+        .and_then(|()| out.flush())
+        .map_err(io("announcing the floors"))?;
+    // Returns at end of file (the bench closed its end, or went away).
+    let _ = std::io::stdin().lock().lines().count();
+    servers.runtime.shutdown_background();
+    Ok(())
+}
+
+/// The floors served by a child process (`exe bench-floors`), stopped when dropped.
+struct FloorProcess {
+    child: std::process::Child,
+    tonic: String,
+    tcp: std::net::SocketAddr,
+}
+
+impl FloorProcess {
+    fn start(exe: &std::path::Path, threads: usize) -> Result<FloorProcess, BenchError> {
+        use std::io::BufRead;
+        use std::process::{Command, Stdio};
+        let mut child = Command::new(exe)
+            .args(["bench-floors", "--server-threads", &threads.max(1).to_string()])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .map_err(io("starting the floors' process"))?;
+        let mut line = String::new();
+        let stdout = child.stdout.take().expect("piped");
+        let read = std::io::BufReader::new(stdout).read_line(&mut line);
+        let announced = read.ok().and_then(|_| {
+            let mut words = line.split_whitespace();
+            (words.next() == Some(READY)).then_some(())?;
+            let tonic = words.next()?.to_string();
+            let tcp = words.next()?.parse().ok()?;
+            Some((tonic, tcp))
+        });
+        let Some((tonic, tcp)) = announced else {
+            let _ = child.kill();
+            let _ = child.wait();
+            return Err(BenchError::Unsuitable(format!(
+                "{} bench-floors did not announce its floors (it printed {:?})",
+                exe.display(),
+                crate::text::truncate(line.trim(), 200)
+            )));
+        };
+        Ok(FloorProcess { child, tonic, tcp })
+    }
+}
+
+impl Drop for FloorProcess {
+    fn drop(&mut self) {
+        // Closing stdin stops it; a kill makes sure.
+        drop(self.child.stdin.take());
+        if !matches!(self.child.try_wait(), Ok(Some(_))) {
+            let _ = self.child.kill();
+        }
+        let _ = self.child.wait();
+    }
 }
 
 impl Servers {
@@ -207,23 +279,26 @@ async fn echo(stream: &mut TcpStream, n: usize, out: &mut Vec<Duration>) -> Resu
     Ok(())
 }
 
-/// Measure the teacher at `teacher` (a token-less one) against the floors, unpinned and, when
-/// the teacher's process id is known (`teacher_pid`), pinned. The calling thread is the client
-/// (on a current-thread runtime of its own, as a student's network loop); call it outside any
-/// runtime.
-pub fn measure(teacher: &str, teacher_pid: Option<u32>, opts: &FloorOptions) -> Result<Vec<Floors>, BenchError> {
-    let servers = Servers::start(opts.server_threads)?;
+/// Measure the teacher at `teacher` (a token-less one) against the floors, served by `exe
+/// bench-floors` (the `teacher` binary), unpinned and, when the teacher's process id is known
+/// (`teacher_pid`), pinned. The calling thread is the client (on a current-thread runtime of
+/// its own, as a student's network loop); call it outside any runtime.
+pub fn measure(
+    exe: &std::path::Path,
+    teacher: &str,
+    teacher_pid: Option<u32>,
+    opts: &FloorOptions,
+) -> Result<Vec<Floors>, BenchError> {
+    let floors = FloorProcess::start(exe, opts.server_threads)?;
     let client = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .map_err(io("starting the client's runtime"))?;
-    let result = client.block_on(measure_with(&servers, teacher, teacher_pid, opts));
-    servers.runtime.shutdown_background();
-    result
+    client.block_on(measure_with(&floors, teacher, teacher_pid, opts))
 }
 
 async fn measure_with(
-    servers: &Servers,
+    servers: &FloorProcess,
     teacher: &str,
     teacher_pid: Option<u32>,
     opts: &FloorOptions,
@@ -251,12 +326,14 @@ async fn measure_with(
     let everywhere = CpuMask::current()?;
     let one = everywhere.first();
     let me = std::process::id();
+    let floors = servers.child.id();
     let mut out = Vec::new();
     for pinned in [false, true] {
         if pinned {
             let Some(pid) = teacher_pid else { break };
-            one.apply(me)?;
-            one.apply(pid)?;
+            for p in [me, floors, pid] {
+                one.apply(p)?;
+            }
         }
         let (mut t, mut g, mut e) = (Vec::new(), Vec::new(), Vec::new());
         // One untimed round first: connections warm, threads settled on their CPUs.
@@ -270,9 +347,8 @@ async fn measure_with(
             echo(&mut tcp, opts.samples, &mut e).await?;
         }
         if pinned {
-            everywhere.apply(me)?;
-            if let Some(pid) = teacher_pid {
-                everywhere.apply(pid)?;
+            for p in [Some(me), Some(floors), teacher_pid].into_iter().flatten() {
+                everywhere.apply(p)?;
             }
         }
         out.push(Floors {

@@ -132,6 +132,10 @@ pub enum Command {
     /// Measure Advise latency and throughput (starts its own teacher unless --addr is given).
     #[cfg(feature = "ops")]
     Bench(crate::ops::cli::BenchArgs),
+    /// The floors of `teacher bench` as a process of their own (started by the bench).
+    #[cfg(feature = "ops")]
+    #[command(hide = true)]
+    BenchFloors(crate::ops::cli::BenchFloorsArgs),
     /// Ask a teacher's gRPC health service; exit 0 when it is SERVING (for container and
     /// supervisor health checks).
     Health(HealthArgs),
