@@ -21,7 +21,7 @@ pub mod soak;
 use crate::ops::bench::Latency;
 use crate::student::remote::{RemoteAdvisor, RemoteError, RemoteOptions};
 use crate::teacher::client::{connect, teacher_client, ClientError};
-use crate::teacher::harness::{rss, ProcError, TeacherLaunch, TeacherProcess};
+use crate::teacher::harness::{cpu_time, rss, ProcError, TeacherLaunch, TeacherProcess};
 use crate::teacher::proto::v1::{AdviseBatchRequest, DescribeRequest};
 use std::fmt;
 use std::path::{Path, PathBuf};
@@ -114,6 +114,10 @@ pub struct FanoutRow {
     pub latency: Latency,
     /// Rounds in which not every teacher voted.
     pub incomplete: usize,
+    /// CPU time per round of the student's process (every thread of it).
+    pub student_cpu: Duration,
+    /// CPU time per round of all teacher processes together.
+    pub teachers_cpu: Duration,
 }
 
 /// [`fanout`]'s result.
@@ -135,7 +139,7 @@ impl fmt::Display for FanoutReport {
         for r in &self.rows {
             writeln!(
                 f,
-                "  {:>3} teachers  {:<6} {:<9} early close {:<3}  n={:<5} p50 {:>8.1} us  p99 {:>8.1} us  mean {:>8.1} us  max {:>9.1} us  rounds without every vote {}",
+                "  {:>3} teachers  {:<6} {:<9} early close {:<3}  n={:<5} p50 {:>8.1} us  p99 {:>8.1} us  mean {:>8.1} us  max {:>9.1} us  CPU per round: student {:>6.1} us, teachers {:>7.1} us  rounds without every vote {}",
                 r.teachers,
                 if r.unary { "unary" } else { "stream" },
                 if r.charged { "charged" } else { "uncharged" },
@@ -145,6 +149,8 @@ impl fmt::Display for FanoutReport {
                 us(r.latency.p99),
                 us(r.latency.mean),
                 us(r.latency.max),
+                us(r.student_cpu),
+                us(r.teachers_cpu),
                 r.incomplete
             )?;
         }
@@ -179,6 +185,12 @@ pub async fn fanout(opts: &FanoutOptions) -> Result<FanoutReport, LoadError> {
             for charged in [true, false] {
                 let mut samples = Vec::with_capacity(rounds);
                 let mut incomplete = 0;
+                let cpu = || {
+                    let student = cpu_time(std::process::id()).unwrap_or_default();
+                    let teachers = procs[..n].iter().filter_map(|p| cpu_time(p.process.pid)).sum::<Duration>();
+                    (student, teachers)
+                };
+                let before = cpu();
                 for state in 0..rounds {
                     let t = Instant::now();
                     let replies = advisor.ask_round(state).await;
@@ -189,6 +201,7 @@ pub async fn fanout(opts: &FanoutOptions) -> Result<FanoutReport, LoadError> {
                         incomplete += 1;
                     }
                 }
+                let after = cpu();
                 rows.push(FanoutRow {
                     teachers: n,
                     charged,
@@ -196,6 +209,8 @@ pub async fn fanout(opts: &FanoutOptions) -> Result<FanoutReport, LoadError> {
                     unary,
                     latency: Latency::of(&mut samples),
                     incomplete,
+                    student_cpu: after.0.saturating_sub(before.0) / rounds as u32,
+                    teachers_cpu: after.1.saturating_sub(before.1) / rounds as u32,
                 });
             }
         }

@@ -316,6 +316,20 @@ pub fn spawn_quiet(exe: &Path, args: &[String], log: &Path) -> Result<Process, P
     Ok(Process { child, pid })
 }
 
+/// CPU time (user plus system) process `pid` has used so far (`/proc/PID/stat`, in clock ticks
+/// of 1/`_SC_CLK_TCK` s, usually 10 ms).
+pub fn cpu_time(pid: u32) -> Option<std::time::Duration> {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The command name (field 2) is in parentheses and may hold spaces: count after its end.
+    let mut fields = text.get(text.rfind(')')? + 1..)?.split_whitespace();
+    // Fields 14 and 15 (utime, stime) are the 12th and 13th after the name.
+    let utime: u64 = fields.nth(11)?.parse().ok()?;
+    let stime: u64 = fields.next()?.parse().ok()?;
+    // SAFETY: sysconf has no preconditions.
+    let ticks = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    (ticks > 0).then(|| std::time::Duration::from_secs_f64((utime + stime) as f64 / ticks as f64))
+}
+
 /// Resident set size and its peak (`VmRSS`, `VmHWM` in /proc/PID/status), in bytes.
 pub fn rss(pid: u32) -> Option<(u64, u64)> {
     let text = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
@@ -325,4 +339,20 @@ pub fn rss(pid: u32) -> Option<(u64, u64)> {
         Some(kb * 1024)
     };
     Some((field("VmRSS:")?, field("VmHWM:")?))
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn cpu_time_reads_this_process_and_refuses_a_missing_one() {
+        // Burn a little CPU so that at least one clock tick has certainly been counted.
+        let mut x = 0u64;
+        let start = std::time::Instant::now();
+        while start.elapsed() < std::time::Duration::from_millis(30) {
+            x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+        }
+        let t = super::cpu_time(std::process::id()).expect("this process's /proc/PID/stat");
+        assert!(t > std::time::Duration::ZERO, "{t:?}");
+        assert_eq!(super::cpu_time(u32::MAX), None);
+    }
 }
