@@ -298,7 +298,7 @@ pub fn measure(
 }
 
 async fn measure_with(
-    servers: &FloorProcess,
+    floors: &FloorProcess,
     teacher: &str,
     teacher_pid: Option<u32>,
     opts: &FloorOptions,
@@ -319,19 +319,19 @@ async fn measure_with(
         })
         .await
         .map_err(|status| BenchError::Rpc { what: "AdviseBatch (warm-up)", status })?;
-    let mut echo_client = teacher_client(connect(&servers.tonic, None).await?, None)?;
-    let mut tcp = TcpStream::connect(servers.tcp).await.map_err(io("connecting to the TCP echo"))?;
+    let mut echo_client = teacher_client(connect(&floors.tonic, None).await?, None)?;
+    let mut tcp = TcpStream::connect(floors.tcp).await.map_err(io("connecting to the TCP echo"))?;
     tcp.set_nodelay(true).map_err(io("TCP_NODELAY"))?;
 
     let everywhere = CpuMask::current()?;
     let one = everywhere.first();
     let me = std::process::id();
-    let floors = servers.child.id();
+    let floors_pid = floors.child.id();
     let mut out = Vec::new();
     for pinned in [false, true] {
         if pinned {
             let Some(pid) = teacher_pid else { break };
-            for p in [me, floors, pid] {
+            for p in [me, floors_pid, pid] {
                 one.apply(p)?;
             }
         }
@@ -347,7 +347,7 @@ async fn measure_with(
             echo(&mut tcp, opts.samples, &mut e).await?;
         }
         if pinned {
-            for p in [Some(me), Some(floors), teacher_pid].into_iter().flatten() {
+            for p in [Some(me), Some(floors_pid), teacher_pid].into_iter().flatten() {
                 everywhere.apply(p)?;
             }
         }

@@ -159,8 +159,8 @@ impl fmt::Display for FanoutReport {
 }
 
 /// Time one student's rounds against 1 and N teacher processes: for each count, over streams
-/// and over unary calls, with early close off and on, `rounds` charged rounds (fresh states of a fresh student) then the same states
-/// again (free re-asks).
+/// and over unary calls, with early close off and on, `rounds` charged rounds (fresh states of
+/// a fresh student) then the same states again (free re-asks), with the CPU time they took.
 pub async fn fanout(opts: &FanoutOptions) -> Result<FanoutReport, LoadError> {
     let mdp = crate::task::domains::load(&opts.domain).map_err(|e| LoadError::Invalid(format!("domain: {e}")))?;
     let rounds = opts.rounds.min(mdp.n_states());
