@@ -18,6 +18,7 @@ pub mod cli;
 pub mod floor;
 pub mod soak;
 
+use crate::learn::advisor::{Advisor, Reply};
 use crate::ops::bench::Latency;
 use crate::student::remote::{RemoteAdvisor, RemoteError, RemoteOptions};
 use crate::teacher::client::{connect, teacher_client, ClientError};
@@ -183,24 +184,30 @@ pub async fn fanout(opts: &FanoutOptions) -> Result<FanoutReport, LoadError> {
             };
             let mut advisor = RemoteAdvisor::connect(&urls[..n], mdp.name(), mdp.fingerprint(), options).await?;
             for charged in [true, false] {
-                let mut samples = Vec::with_capacity(rounds);
-                let mut incomplete = 0;
                 let cpu = || {
                     let student = cpu_time(std::process::id()).unwrap_or_default();
                     let teachers = procs[..n].iter().filter_map(|p| cpu_time(p.process.pid)).sum::<Duration>();
                     (student, teachers)
                 };
                 let before = cpu();
-                for state in 0..rounds {
-                    let t = Instant::now();
-                    let replies = advisor.ask_round(state).await;
-                    samples.push(t.elapsed());
-                    let voted =
-                        replies.iter().filter(|r| matches!(r, crate::learn::advisor::Reply::Action { .. })).count();
-                    if voted < n {
-                        incomplete += 1;
+                // As the student daemon asks: `ask_all` from a blocking thread (the learner's).
+                let timed = tokio::task::spawn_blocking(move || {
+                    let mut samples = Vec::with_capacity(rounds);
+                    let mut incomplete = 0;
+                    for state in 0..rounds {
+                        let t = Instant::now();
+                        let replies = advisor.ask_all(state);
+                        samples.push(t.elapsed());
+                        if replies.iter().filter(|r| matches!(r, Reply::Action { .. })).count() < n {
+                            incomplete += 1;
+                        }
                     }
-                }
+                    (advisor, samples, incomplete)
+                })
+                .await
+                .map_err(|e| LoadError::Invalid(format!("fan-out: the rounds' thread failed: {e}")))?;
+                let (returned, mut samples, incomplete) = timed;
+                advisor = returned;
                 let after = cpu();
                 rows.push(FanoutRow {
                     teachers: n,
