@@ -7,6 +7,31 @@ use policy_advice::task::policies::{Policy, PolicyKind};
 use policy_advice::task::solver::{evaluate_deterministic, solve, SolveOptions};
 use std::collections::VecDeque;
 
+#[test]
+fn long_locks_are_solved_by_exact_evaluation() {
+    // Only the lock's last state branches (it stays with probability 0.9): the solver reduces the
+    // optimal policy's chain to that state and solves it in a few sweeps, where relative value
+    // iteration alone needs 11,813 sweeps at n = 200 and 691,803 at n = 1000.
+    for n in [200, 1000] {
+        let m = combination_lock::build(n);
+        let sol = solve(&m, &opts()).unwrap();
+        let exact = (10.0 - n as f64) / (n as f64 + 10.0);
+        assert!((sol.gain - exact).abs() < 1e-9, "n = {n}: gain {} vs {exact}", sol.gain);
+        assert!(sol.sweeps <= 5, "n = {n}: {} sweeps", sol.sweeps);
+        assert!(sol.policy[..n].iter().all(|&a| a == 0), "n = {n}: action a everywhere");
+        for s in 0..m.n_states() {
+            let best = m.pairs(s).map(|p| sol.q[p]).fold(f64::NEG_INFINITY, f64::max);
+            assert!((best - sol.bias[s]).abs() < 1e-7, "n = {n}, state {s}: {best} vs {}", sol.bias[s]);
+        }
+    }
+    let m = combination_lock::build(200);
+    let plain = solve(&m, &SolveOptions { exact_evaluations: 0, ..opts() }).unwrap();
+    let fast = solve(&m, &opts()).unwrap();
+    let worst = fast.q.iter().zip(&plain.q).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    assert!(worst < 1e-6, "Q differs from plain relative value iteration's by {worst}");
+    assert_eq!(fast.policy, plain.policy);
+}
+
 fn opts() -> SolveOptions {
     SolveOptions { epsilon: 1e-11, ..SolveOptions::default() }
 }

@@ -88,6 +88,39 @@ fn deterministic_mdp(seed: u64, s_count: usize, a_count: usize) -> Mdp {
     b.build().unwrap()
 }
 
+/// A random MDP where some pairs have one successor and others two or three (a few branching
+/// states per greedy policy, or many), communicating through action 0's deterministic cycle
+/// s -> s+1 (mod S): the case where the solver's exact evaluation reduces the chain to its
+/// branching states. Its greedy policies can be multichain (a singular reduced system).
+fn mixed_mdp(seed: u64, s_count: usize, a_count: usize) -> Mdp {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+    let mut b = MdpBuilder::new(format!("mixed-{seed}"), s_count, a_count);
+    for s in 0..s_count {
+        for a in 0..rng.random_range(1..=a_count) {
+            if a == 0 || rng.random_bool(0.5) {
+                let t = if a == 0 { (s + 1) % s_count } else { rng.random_range(0..s_count) };
+                b.transition(s, a, t, 1.0, None).unwrap();
+            } else {
+                let mut targets: Vec<usize> =
+                    (0..rng.random_range(2..=3)).map(|_| rng.random_range(0..s_count)).collect();
+                targets.sort_unstable();
+                targets.dedup();
+                let weights: Vec<f64> = targets.iter().map(|_| rng.random_range(0.1..1.0)).collect();
+                let total: f64 = weights.iter().sum();
+                let mut used = 0.0;
+                for (i, (&t, &w)) in targets.iter().zip(&weights).enumerate() {
+                    let p = if i + 1 == targets.len() { 1.0 - used } else { w / total };
+                    used += p;
+                    b.transition(s, a, t, p, None).unwrap();
+                }
+            }
+            b.reward(s, a, f64::from(rng.random_range(-2i32..=2))).unwrap();
+        }
+    }
+    b.build().unwrap()
+}
+
 fn opts() -> SolveOptions {
     SolveOptions { epsilon: 1e-11, ..SolveOptions::default() }
 }
@@ -115,6 +148,20 @@ proptest! {
                 let best = m.pairs(st).map(|p| sol.q[p]).fold(f64::NEG_INFINITY, f64::max);
                 prop_assert!((best - sol.bias[st]).abs() < 1e-7 * (1.0 + sol.span), "state {st}: {best} vs {}", sol.bias[st]);
             }
+        }
+    }
+
+    #[test]
+    fn exact_evaluation_of_branching_chains_changes_nothing(seed in any::<u64>(), s in 1usize..40, a in 1usize..4) {
+        let m = mixed_mdp(seed, s, a);
+        let fast = solve(&m, &opts()).unwrap();
+        let plain = solve(&m, &SolveOptions { exact_evaluations: 0, ..opts() }).unwrap();
+        prop_assert!((fast.gain - plain.gain).abs() < 1e-9, "{} vs {}", fast.gain, plain.gain);
+        let exact = evaluate(&m, &deterministic_weights(&m, &fast.policy).unwrap()).unwrap();
+        prop_assert!(exact.per_state.iter().all(|&g| (g - fast.gain).abs() < 1e-9), "{:?} vs {}", exact.per_state, fast.gain);
+        for st in 0..m.n_states() {
+            let best = m.pairs(st).map(|p| fast.q[p]).fold(f64::NEG_INFINITY, f64::max);
+            prop_assert!((best - fast.bias[st]).abs() < 1e-7 * (1.0 + fast.span), "state {st}: {best} vs {}", fast.bias[st]);
         }
     }
 

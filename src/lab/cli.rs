@@ -248,7 +248,7 @@ pub struct SolverArgs {
     /// Partial evaluations of the greedy policy after each full sweep (0: plain RVI).
     #[arg(long, default_value_t = SolveOptions::default().evaluation_steps)]
     pub evaluation_steps: usize,
-    /// Exact evaluations of a stable greedy policy with a deterministic chain (0: none).
+    /// Exact evaluations of a stable greedy policy whose chain branches in at most 128 states (0: none).
     #[arg(long, default_value_t = SolveOptions::default().exact_evaluations)]
     pub exact_evaluations: usize,
 }

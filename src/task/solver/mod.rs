@@ -3,7 +3,7 @@
 //! * [`solve`]: relative value iteration with the aperiodicity transform
 //!   P' = tau P + (1 - tau) I (accelerated by partial evaluations of the greedy policy between
 //!   full sweeps, i.e. modified policy iteration, and by exact evaluation of a stable greedy
-//!   policy whose chain is deterministic, i.e. policy iteration; the stopping rule is always
+//!   policy whose chain branches in few states, i.e. policy iteration; the stopping rule is always
 //!   checked on a full sweep, so the result is what plain RVI gives), giving the optimal gain lambda*, the bias h*, its span sp(h*),
 //!   Q*(s,a) = r(s,a) + sum P(s'|s,a) h*(s') - lambda*, and the greedy policy. One sweep costs
 //!   O(nnz). The transform leaves the gain unchanged and scales the bias by 1/tau.
@@ -34,9 +34,10 @@ pub struct SolveOptions {
     /// Partial evaluation sweeps of the greedy policy after each full sweep (modified policy
     /// iteration; 0 is plain relative value iteration). Each costs about 1/|A| of a full sweep.
     pub evaluation_steps: usize,
-    /// Exact evaluations of a stable greedy policy with a deterministic chain (policy
-    /// iteration's evaluation step, O(|S|) each) allowed per solve; 0 turns them off. Either
-    /// way convergence is declared only on a full sweep.
+    /// Exact evaluations of a stable greedy policy whose chain branches in at most
+    /// [`EXACT_BRANCHING`] states (policy iteration's evaluation step, O(|S| + K^3) each for K
+    /// branching states) allowed per solve; 0 turns them off. Either way convergence is
+    /// declared only on a full sweep.
     pub exact_evaluations: usize,
 }
 
@@ -140,30 +141,33 @@ fn policy_sweep(m: &Mdp, tau: f64, choice: &[usize], u: &[f64], out: &mut [f64])
     }
 }
 
-/// The exact bias of the policy `choice` when each of its pairs has a single successor (a
-/// deterministic chain: Block Dude, the combination lock) and its gain is the same in every
-/// state; `None` otherwise. O(|S|): every state's path leads into a cycle, whose mean reward is
-/// the gain; h(s) = r(s) - g + h(next(s)), with h = 0 at one state of each cycle. This is the
-/// evaluation step of policy iteration, exact where value iteration is slowest (a long
-/// deterministic cycle contracts by only ~cos(pi / length) per transformed sweep).
-fn deterministic_bias(m: &Mdp, choice: &[usize]) -> Option<Vec<f64>> {
+/// Most states whose greedy pair has more than one successor that [`policy_bias`] takes on: its
+/// dense system costs O(K^3), about 1.4 million operations at this bound (the grid world, 103
+/// states, all branching: about 50 µs).
+pub const EXACT_BRANCHING: usize = 128;
+
+/// Where each state's path of single-successor pairs under a policy ends.
+struct Paths {
+    /// The branching state (a pair with several successors) or cycle anchor the path reaches.
+    end: Vec<usize>,
+    /// Steps from the state to `end`, and the rewards collected on them.
+    steps: Vec<f64>,
+    reward: Vec<f64>,
+    /// Gain of the cycles of single-successor pairs (all equal, else the walk gives up).
+    cycle_gain: Option<f64>,
+}
+
+/// Follow every state's single successors (O(|S|)) to its first branching state (`None` in
+/// `succ`) or around a cycle, whose first state met is its anchor (h = 0 there) and whose mean
+/// reward is its gain. `None` when two cycles' gains differ (the policy's gain is not the same
+/// in every state).
+fn walk(succ: &[Option<usize>], reward: impl Fn(usize) -> f64, tolerance: f64) -> Option<Paths> {
     const NEW: u8 = 0;
     const ON_PATH: u8 = 1;
     const DONE: u8 = 2;
-    let n = m.n_states();
-    let mut succ = Vec::with_capacity(n);
-    for &p in choice {
-        match m.successors(p) {
-            &[next] => succ.push(next as usize),
-            _ => return None,
-        }
-    }
-    let reward = |s: usize| m.pair_reward[choice[s]];
-    let (lo, hi) = m.reward_range();
-    let tolerance = 1e-12 * (1.0 + lo.abs().max(hi.abs()));
+    let n = succ.len();
+    let mut paths = Paths { end: vec![0; n], steps: vec![0.0; n], reward: vec![0.0; n], cycle_gain: None };
     let mut state = vec![NEW; n];
-    let mut h = vec![0.0; n];
-    let mut gain: Option<f64> = None;
     let mut path = Vec::new();
     for root in 0..n {
         if state[root] != NEW {
@@ -174,34 +178,166 @@ fn deterministic_bias(m: &Mdp, choice: &[usize]) -> Option<Vec<f64>> {
         while state[s] == NEW {
             state[s] = ON_PATH;
             path.push(s);
-            s = succ[s];
+            match succ[s] {
+                Some(next) => s = next,
+                None => break,
+            }
         }
         let mut tail = path.len();
-        if state[s] == ON_PATH {
-            // A new cycle: from s around to the end of the path.
+        if succ[s].is_none() && state[s] == ON_PATH {
+            // The path stopped at a new branching state: its own end.
+            paths.end[s] = s;
+            tail -= 1;
+        } else if state[s] == ON_PATH {
+            // A new cycle, from s around to the end of the path; s is its anchor.
             let start = path.iter().rposition(|&x| x == s).expect("s is on the path");
             let cycle = &path[start..];
             let g = cycle.iter().map(|&c| reward(c)).sum::<f64>() / cycle.len() as f64;
-            match gain {
-                None => gain = Some(g),
+            match paths.cycle_gain {
+                None => paths.cycle_gain = Some(g),
                 Some(g0) if (g - g0).abs() > tolerance => return None,
                 Some(_) => {}
             }
-            h[s] = 0.0;
+            paths.end[s] = s;
             for &c in cycle[1..].iter().rev() {
-                h[c] = reward(c) - g + h[succ[c]];
+                let next = succ[c].expect("a cycle's states have one successor");
+                paths.end[c] = s;
+                paths.steps[c] = paths.steps[next] + 1.0;
+                paths.reward[c] = paths.reward[next] + reward(c);
             }
             tail = start;
         }
-        let g = gain.expect("a path ends in a cycle");
         for &x in path[..tail].iter().rev() {
-            h[x] = reward(x) - g + h[succ[x]];
+            let next = succ[x].expect("only a path's last state can branch");
+            paths.end[x] = paths.end[next];
+            paths.steps[x] = paths.steps[next] + 1.0;
+            paths.reward[x] = paths.reward[next] + reward(x);
         }
         for &x in &path {
             state[x] = DONE;
         }
     }
-    Some(h)
+    Some(paths)
+}
+
+/// Solve `a x = b` in place (row-major, `k` x `k`) by Gaussian elimination with partial
+/// pivoting; `None` when a pivot is below `1e-12` of the largest entry (singular).
+fn solve_dense(a: &mut [f64], b: &mut [f64], k: usize) -> Option<()> {
+    let scale = a.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    for col in 0..k {
+        let pivot = (col..k).max_by(|&i, &j| a[i * k + col].abs().total_cmp(&a[j * k + col].abs()))?;
+        if a[pivot * k + col].abs() <= 1e-12 * scale {
+            return None;
+        }
+        if pivot != col {
+            for j in 0..k {
+                a.swap(pivot * k + j, col * k + j);
+            }
+            b.swap(pivot, col);
+        }
+        let (top, rest) = a.split_at_mut((col + 1) * k);
+        let row = &top[col * k..];
+        for (i, below) in rest.chunks_exact_mut(k).enumerate() {
+            let f = below[col] / row[col];
+            if f != 0.0 {
+                for (x, &y) in below[col..].iter_mut().zip(&row[col..]) {
+                    *x -= f * y;
+                }
+                b[col + 1 + i] -= f * b[col];
+            }
+        }
+    }
+    for col in (0..k).rev() {
+        let tail: f64 = (col + 1..k).map(|j| a[col * k + j] * b[j]).sum();
+        b[col] = (b[col] - tail) / a[col * k + col];
+    }
+    Some(())
+}
+
+/// The exact bias of the policy `choice` (a pair per state) when at most [`EXACT_BRANCHING`] of
+/// its pairs have more than one successor and its gain is the same in every state; `None`
+/// otherwise. This is the evaluation step of policy iteration, exact where value iteration is
+/// slowest: a long chain of single-successor pairs (Block Dude, the combination lock, whose
+/// last state alone branches) contracts by only ~cos(pi / length) per transformed sweep.
+///
+/// A state on a path of single successors has h(s) = R(s) - g L(s) + h(e(s)), where the path
+/// meets e(s) (its first branching state, or the anchor of the cycle it runs into, h = 0 there)
+/// after L(s) steps collecting reward R(s). What remains is a dense system in the branching
+/// states' biases and the gain, h(b) - sum_y P(b, y) h(e(y)) + g (1 + sum_y P(b, y) L(y)) =
+/// r(b) + sum_y P(b, y) R(y), with h = 0 at the first branching state unless a cycle fixes the
+/// gain: O(|S| + K^3) for K branching states. A singular system (a closed class of its own
+/// among the branching states beside a cycle, or several classes) gives `None`.
+fn policy_bias(m: &Mdp, choice: &[usize]) -> Option<Vec<f64>> {
+    let mut succ = Vec::with_capacity(choice.len());
+    let mut branching = Vec::new();
+    for (s, &p) in choice.iter().enumerate() {
+        match m.successors(p) {
+            &[next] => succ.push(Some(next as usize)),
+            _ => {
+                if branching.len() == EXACT_BRANCHING {
+                    return None;
+                }
+                branching.push(s);
+                succ.push(None);
+            }
+        }
+    }
+    let reward = |s: usize| m.pair_reward[choice[s]];
+    let (lo, hi) = m.reward_range();
+    let paths = walk(&succ, reward, 1e-12 * (1.0 + lo.abs().max(hi.abs())))?;
+    let mut h = vec![0.0; m.n_states()];
+    let gain = match paths.cycle_gain {
+        Some(g) if branching.is_empty() => g,
+        // A path without a branching state ends in a cycle: only an empty task gets here.
+        None if branching.is_empty() => return None,
+        known => {
+            // Unknowns: the gain (unless a cycle fixed it) in place of the first branching
+            // state's bias, then the other branching states' biases.
+            let k = branching.len();
+            let mut column = vec![usize::MAX; m.n_states()];
+            for (i, &b) in branching.iter().enumerate() {
+                column[b] = i;
+            }
+            let (mut a, mut rhs) = (vec![0.0; k * k], vec![0.0; k]);
+            for (i, &b) in branching.iter().enumerate() {
+                let row = &mut a[i * k..(i + 1) * k];
+                let (mut g_coef, mut r) = (1.0, reward(b));
+                let p = choice[b];
+                for (&y, &q) in m.successors(p).iter().zip(m.probs(p)) {
+                    let y = y as usize;
+                    g_coef += q * paths.steps[y];
+                    r += q * paths.reward[y];
+                    let c = column[paths.end[y]];
+                    if c != usize::MAX && (c != 0 || known.is_some()) {
+                        row[c] -= q;
+                    }
+                }
+                if i != 0 || known.is_some() {
+                    row[i] += 1.0;
+                }
+                match known {
+                    Some(g) => r -= g * g_coef,
+                    None => row[0] += g_coef,
+                }
+                rhs[i] = r;
+            }
+            solve_dense(&mut a, &mut rhs, k)?;
+            for (i, &b) in branching.iter().enumerate() {
+                h[b] = rhs[i];
+            }
+            match known {
+                Some(g) => g,
+                None => {
+                    h[branching[0]] = 0.0;
+                    rhs[0]
+                }
+            }
+        }
+    };
+    for s in 0..m.n_states() {
+        h[s] = paths.reward[s] - gain * paths.steps[s] + h[paths.end[s]];
+    }
+    h.iter().all(|x| x.is_finite()).then_some(h)
 }
 
 /// Full sweeps without progress after which the solver stops partial evaluations.
@@ -229,7 +365,7 @@ pub fn solve(m: &Mdp, opts: &SolveOptions) -> Result<Solution, SolverError> {
     let mut evaluation_steps = opts.evaluation_steps;
     let (mut best_span, mut stalled) = (f64::INFINITY, 0);
     // Policy-iteration shortcut: once the greedy policy holds for two sweeps, evaluate it exactly
-    // if its chain is deterministic and take its bias as the next iterate. If the policy is
+    // if its chain branches in few states and take its bias as the next iterate. If the policy is
     // optimal the next full sweep meets the stopping rule; if not, that sweep improves on it.
     let (mut previous, mut evaluated, mut evaluations) = (Vec::new(), Vec::new(), 0);
     let gain = loop {
@@ -245,7 +381,7 @@ pub fn solve(m: &Mdp, opts: &SolveOptions) -> Result<Solution, SolverError> {
         if evaluations < opts.exact_evaluations && choice == previous && choice != evaluated {
             evaluated.clone_from(&choice);
             evaluations += 1;
-            if let Some(h) = deterministic_bias(m, &choice) {
+            if let Some(h) = policy_bias(m, &choice) {
                 // In the transformed problem the bias is h / tau.
                 for (a, b) in u.iter_mut().zip(&h) {
                     *a = (b - h[reference]) / opts.tau;
@@ -309,4 +445,92 @@ fn pick(m: &Mdp, q: &[f64], sign: f64) -> Vec<usize> {
             m.pair_action(p)
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{evaluate, policy_bias, EXACT_BRANCHING};
+    use crate::task::domains::combination_lock;
+    use crate::task::mdp::{Mdp, MdpBuilder};
+    use rand::{Rng, SeedableRng};
+
+    /// The gain that `h` gives in each state, r(s) + sum_s' P(s'|s) h(s') - h(s) (Poisson's
+    /// equation holds when it is the same everywhere).
+    fn implied_gains(m: &Mdp, choice: &[usize], h: &[f64]) -> Vec<f64> {
+        choice.iter().enumerate().map(|(s, &p)| m.pair_reward(p) + m.expect(p, h) - h[s]).collect()
+    }
+
+    #[test]
+    fn a_long_lock_reduces_to_its_last_state() {
+        let n = 500;
+        let m = combination_lock::build(n);
+        let choice: Vec<usize> = (0..m.n_states()).map(|s| m.state_pairs[s]).collect();
+        let h = policy_bias(&m, &choice).expect("one branching state");
+        let exact = (10.0 - n as f64) / (n as f64 + 10.0);
+        for g in implied_gains(&m, &choice, &h) {
+            assert!((g - exact).abs() < 1e-9, "{g} vs {exact}");
+        }
+    }
+
+    #[test]
+    fn random_policies_are_evaluated_exactly_or_refused() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
+        let (mut solved, mut refused) = (0, 0);
+        for case in 0..400 {
+            let states = rng.random_range(1..30);
+            let mut b = MdpBuilder::new(format!("mixed-{case}"), states, 2);
+            for s in 0..states {
+                for a in 0..2 {
+                    let branching = rng.random_bool(0.3);
+                    let k = if branching { rng.random_range(2..=3) } else { 1 };
+                    let mut targets: Vec<usize> = (0..k).map(|_| rng.random_range(0..states)).collect();
+                    targets.sort_unstable();
+                    targets.dedup();
+                    let w = 1.0 / targets.len() as f64;
+                    for &t in &targets {
+                        b.transition(s, a, t, w, None).unwrap();
+                    }
+                    b.reward(s, a, f64::from(rng.random_range(-3i32..=3))).unwrap();
+                }
+            }
+            let m = b.build().unwrap();
+            let choice: Vec<usize> = (0..states).map(|s| m.state_pairs[s] + rng.random_range(0..2)).collect();
+            let mut weights = vec![0.0; m.n_pairs()];
+            choice.iter().for_each(|&p| weights[p] = 1.0);
+            let truth = evaluate(&m, &weights).unwrap();
+            let constant = truth.per_state.iter().all(|g| (g - truth.start).abs() < 1e-9);
+            match policy_bias(&m, &choice) {
+                Some(h) => {
+                    assert!(constant, "case {case}: a bias for a policy whose gain varies: {:?}", truth.per_state);
+                    for (s, g) in implied_gains(&m, &choice, &h).into_iter().enumerate() {
+                        assert!((g - truth.start).abs() < 1e-9, "case {case}, state {s}: gain {g} vs {}", truth.start);
+                    }
+                    solved += 1;
+                }
+                None => {
+                    // Refused only where no single gain exists or a class has no cycle anchor.
+                    assert!(
+                        !constant || truth.recurrent_classes > 1,
+                        "case {case}: a unichain policy refused ({} classes)",
+                        truth.recurrent_classes
+                    );
+                    refused += 1;
+                }
+            }
+        }
+        assert!(solved > 200 && refused > 20, "solved {solved}, refused {refused}");
+    }
+
+    #[test]
+    fn too_many_branching_states_are_left_to_the_sweeps() {
+        let states = EXACT_BRANCHING + 1;
+        let mut b = MdpBuilder::new("branching", states, 1);
+        for s in 0..states {
+            b.transition(s, 0, (s + 1) % states, 0.5, None).unwrap();
+            b.transition(s, 0, s, 0.5, None).unwrap();
+            b.reward(s, 0, 1.0).unwrap();
+        }
+        let m = b.build().unwrap();
+        assert!(policy_bias(&m, &(0..states).collect::<Vec<_>>()).is_none());
+    }
 }
