@@ -7,9 +7,9 @@ sp(V_{n+1} - V_n) < 1e-8, on the transformed problem P' = tau P + (1 - tau) I (t
 pymdptoolbox has no aperiodicity transform, so it is given the transformed matrices, which is
 exactly the problem our solver iterates on (without it, periodic tasks such as Block Dude never
 converge). mdpsolver gets the original sparse P with criterion "average", tolerance 1e-8 and
-`parallel=False` (our solver is single-threaded). Actions that a state does not have (the
-combination lock's last state) are filled with a copy of its first action, which changes neither
-the optimum nor the work per sweep much. File loading and model building are excluded on every
+`parallel=False` (our solver is single-threaded below 2^20 transitions: every task here).
+Actions that a state does not have (the combination lock's last state) are filled with a copy
+of its first action, which changes neither the optimum nor the work per sweep much. File loading and model building are excluded on every
 side; each time is the median of RUNS runs, and the whole measurement is repeated ROUNDS times
 (min and median of the round medians are printed: the machine may be shared).
 

@@ -6,7 +6,8 @@
 //!   policy whose chain branches in few states, i.e. policy iteration; the stopping rule is always
 //!   checked on a full sweep, so the result is what plain RVI gives), giving the optimal gain lambda*, the bias h*, its span sp(h*),
 //!   Q*(s,a) = r(s,a) + sum P(s'|s,a) h*(s') - lambda*, and the greedy policy. One sweep costs
-//!   O(nnz). The transform leaves the gain unchanged and scales the bias by 1/tau.
+//!   O(nnz), on two threads for large tasks. The transform leaves the gain unchanged and scales
+//!   the bias by 1/tau.
 //! * [`evaluate`]: the exact gain of a fixed (deterministic or stochastic) policy, per state,
 //!   even when the policy is multichain: the chain's strongly connected components are found
 //!   (Tarjan), each closed class is solved by relative value iteration restricted to it, and
@@ -92,19 +93,56 @@ impl Solution {
     }
 }
 
+/// Transitions from which a sweep runs on two threads: below it the data stays in the caches
+/// and a thread's start-up (tens of µs) costs more than half a sweep.
+pub const PARALLEL_NNZ: usize = 1 << 20;
+
+/// Run `f(first, out, choice)` over the states, on two threads (each half of the states with
+/// its own slices of `out` and `choice`) when the task has at least [`PARALLEL_NNZ`]
+/// transitions. Every state's result is computed alone, so the answer is the same either way.
+fn split_states<T: Send, R: Send>(
+    m: &Mdp,
+    out: &mut [f64],
+    choice: &mut [T],
+    f: impl Fn(usize, &mut [f64], &mut [T]) -> R + Sync,
+) -> (R, Option<R>) {
+    if m.n_transitions() < PARALLEL_NNZ {
+        return (f(0, out, choice), None);
+    }
+    let mid = out.len() / 2;
+    let (out_a, out_b) = out.split_at_mut(mid);
+    let (choice_a, choice_b) = choice.split_at_mut(mid.min(choice.len()));
+    std::thread::scope(|scope| {
+        let f = &f;
+        let b = scope.spawn(move || f(mid, out_b, choice_b));
+        let a = f(0, out_a, choice_a);
+        (a, Some(b.join().unwrap_or_else(|e| std::panic::resume_unwind(e))))
+    })
+}
+
 /// One sweep of u' = max_a [ r + tau P u ] + (1 - tau) u. Returns (min, max) of u' - u, which
 /// bound the optimal gain; `choice` receives the maximising pair of each state.
 ///
-/// The hot loop of the solver: one linear pass over the CSR arrays, O(nnz).
-#[inline]
+/// The hot loop of the solver: one linear pass over the CSR arrays, O(nnz), on two threads
+/// from [`PARALLEL_NNZ`] transitions.
 pub fn sweep(m: &Mdp, tau: f64, u: &[f64], out: &mut [f64], choice: &mut [usize]) -> (f64, f64) {
     let n = m.n_states();
     assert!(u.len() == n && out.len() == n && choice.len() == n, "vectors must have one entry per state");
+    match split_states(m, out, choice, |first, out, choice| sweep_states(m, tau, u, first, out, choice)) {
+        (a, None) => a,
+        ((lo_a, hi_a), Some((lo_b, hi_b))) => (lo_a.min(lo_b), hi_a.max(hi_b)),
+    }
+}
+
+/// [`sweep`] over the states `first..first + out.len()`; `u` is indexed by state.
+#[inline]
+fn sweep_states(m: &Mdp, tau: f64, u: &[f64], first: usize, out: &mut [f64], choice: &mut [usize]) -> (f64, f64) {
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     let (next, prob) = (&m.next[..], &m.prob[..]);
-    let mut p = 0;
-    let mut t = 0;
-    for s in 0..n {
+    let mut p = m.state_pairs[first];
+    let mut t = m.pair_trans[p];
+    for (i, (out, choice)) in out.iter_mut().zip(choice.iter_mut()).enumerate() {
+        let s = first + i;
         let mut best = f64::NEG_INFINITY;
         let mut best_pair = p;
         let pair_end = m.state_pairs[s + 1];
@@ -113,7 +151,7 @@ pub fn sweep(m: &Mdp, tau: f64, u: &[f64], out: &mut [f64], choice: &mut [usize]
             let mut acc = 0.0;
             while t < t_end {
                 // SAFETY: the builder checks every successor id against the state count, and
-                // `u.len() == n` was asserted above.
+                // `sweep` asserted `u.len() == n`.
                 acc += prob[t] * unsafe { *u.get_unchecked(next[t] as usize) };
                 t += 1;
             }
@@ -124,20 +162,71 @@ pub fn sweep(m: &Mdp, tau: f64, u: &[f64], out: &mut [f64], choice: &mut [usize]
             best_pair = if better { p } else { best_pair };
             p += 1;
         }
-        choice[s] = best_pair;
+        *choice = best_pair;
         let new = best + (1.0 - tau) * u[s];
         let d = new - u[s];
         lo = lo.min(d);
         hi = hi.max(d);
-        out[s] = new;
+        *out = new;
     }
     (lo, hi)
 }
 
-/// One sweep of u' = r_pi + tau P_pi u + (1 - tau) u for the fixed pairs `choice`: O(nnz / A).
-fn policy_sweep(m: &Mdp, tau: f64, choice: &[usize], u: &[f64], out: &mut [f64]) {
-    for (s, &p) in choice.iter().enumerate() {
-        out[s] = m.pair_reward[p] + tau * m.expect(p, u) + (1.0 - tau) * u[s];
+/// Transitions from which the partial evaluations read a compact copy of the greedy policy's
+/// chain ([`PolicyChain`]) instead of every |A|-th pair of the task's arrays: once those leave
+/// the caches the strided reads defeat the prefetcher; below this the copy costs more than it
+/// saves (Block Dude: 13% slower).
+pub const GATHER_NNZ: usize = 1 << 17;
+
+/// One sweep of u' = r_pi + tau P_pi u + (1 - tau) u for a fixed policy whose state `s` has the
+/// reward and transitions `pair(s)`; split as [`sweep`] is.
+fn evaluation_sweep<'a>(
+    m: &Mdp,
+    tau: f64,
+    u: &[f64],
+    out: &mut [f64],
+    pair: impl Fn(usize) -> (f64, &'a [u32], &'a [f64]) + Sync,
+) {
+    // No per-state output besides `out`: an empty second slice.
+    split_states(m, out, &mut [(); 0], |first, out, _| {
+        for (i, out) in out.iter_mut().enumerate() {
+            let s = first + i;
+            let (reward, next, prob) = pair(s);
+            let acc: f64 = next.iter().zip(prob).map(|(&y, &q)| q * u[y as usize]).sum();
+            *out = reward + tau * acc + (1.0 - tau) * u[s];
+        }
+    });
+}
+
+/// The chain of one policy, its pairs' transitions gathered contiguously (CSR by state).
+#[derive(Default)]
+struct PolicyChain {
+    start: Vec<usize>,
+    next: Vec<u32>,
+    prob: Vec<f64>,
+    reward: Vec<f64>,
+}
+
+impl PolicyChain {
+    /// Refill with the pairs `choice` (one per state): O(nnz / A).
+    fn gather(&mut self, m: &Mdp, choice: &[usize]) {
+        self.start.clear();
+        self.next.clear();
+        self.prob.clear();
+        self.reward.clear();
+        self.start.push(0);
+        for &p in choice {
+            self.next.extend_from_slice(m.successors(p));
+            self.prob.extend_from_slice(m.probs(p));
+            self.reward.push(m.pair_reward[p]);
+            self.start.push(self.next.len());
+        }
+    }
+
+    /// State `s`'s reward and transitions.
+    fn pair(&self, s: usize) -> (f64, &[u32], &[f64]) {
+        let r = self.start[s]..self.start[s + 1];
+        (self.reward[s], &self.next[r.clone()], &self.prob[r])
     }
 }
 
@@ -368,6 +457,7 @@ pub fn solve(m: &Mdp, opts: &SolveOptions) -> Result<Solution, SolverError> {
     // if its chain branches in few states and take its bias as the next iterate. If the policy is
     // optimal the next full sweep meets the stopping rule; if not, that sweep improves on it.
     let (mut previous, mut evaluated, mut evaluations) = (Vec::new(), Vec::new(), 0);
+    let mut chain = PolicyChain::default();
     let gain = loop {
         let (lo, hi) = sweep(m, opts.tau, &u, &mut next, &mut choice);
         sweeps += 1;
@@ -406,8 +496,19 @@ pub fn solve(m: &Mdp, opts: &SolveOptions) -> Result<Solution, SolverError> {
                 evaluation_steps = 0;
             }
         }
+        let gather = evaluation_steps > 0 && m.n_transitions() >= GATHER_NNZ;
+        if gather {
+            chain.gather(m, &choice);
+        }
         for _ in 0..evaluation_steps {
-            policy_sweep(m, opts.tau, &choice, &u, &mut next);
+            if gather {
+                evaluation_sweep(m, opts.tau, &u, &mut next, |s| chain.pair(s));
+            } else {
+                evaluation_sweep(m, opts.tau, &u, &mut next, |s| {
+                    let p = choice[s];
+                    (m.pair_reward[p], m.successors(p), m.probs(p))
+                });
+            }
             evaluation_sweeps += 1;
             normalise(&mut u, &next, reference);
         }
@@ -449,8 +550,11 @@ fn pick(m: &Mdp, q: &[f64], sign: f64) -> Vec<usize> {
 
 #[cfg(test)]
 mod tests {
-    use super::{evaluate, policy_bias, EXACT_BRANCHING};
-    use crate::task::domains::combination_lock;
+    use super::{
+        evaluate, evaluation_sweep, policy_bias, sweep, sweep_states, PolicyChain, EXACT_BRANCHING, GATHER_NNZ,
+        PARALLEL_NNZ,
+    };
+    use crate::task::domains::{combination_lock, random_mdp};
     use crate::task::mdp::{Mdp, MdpBuilder};
     use rand::{Rng, SeedableRng};
 
@@ -532,5 +636,28 @@ mod tests {
         }
         let m = b.build().unwrap();
         assert!(policy_bias(&m, &(0..states).collect::<Vec<_>>()).is_none());
+    }
+
+    #[test]
+    fn two_threads_and_the_gathered_chain_give_the_same_sweeps_bit_for_bit() {
+        // 60,000 states x 4 actions x 5 successors: 1.2 million transitions, above both bounds.
+        let m = random_mdp::build(60_000, 4, 5, 3);
+        assert!(m.n_transitions() >= PARALLEL_NNZ && PARALLEL_NNZ >= GATHER_NNZ);
+        let n = m.n_states();
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
+        let u: Vec<f64> = (0..n).map(|_| rng.random_range(-3.0..3.0)).collect();
+        let (mut split, mut alone) = (vec![0.0; n], vec![0.0; n]);
+        let (mut split_choice, mut alone_choice) = (vec![0; n], vec![0; n]);
+        let split_span = sweep(&m, 0.9, &u, &mut split, &mut split_choice);
+        let alone_span = sweep_states(&m, 0.9, &u, 0, &mut alone, &mut alone_choice);
+        assert_eq!(split_span, alone_span);
+        assert!(split == alone && split_choice == alone_choice);
+        let mut chain = PolicyChain::default();
+        chain.gather(&m, &split_choice);
+        evaluation_sweep(&m, 0.9, &u, &mut split, |s| chain.pair(s));
+        for (s, &p) in split_choice.iter().enumerate() {
+            alone[s] = m.pair_reward(p) + 0.9 * m.expect(p, &u) + (1.0 - 0.9) * u[s];
+        }
+        assert!(split == alone);
     }
 }
