@@ -36,7 +36,7 @@ pub struct SolveOptions {
     /// iteration; 0 is plain relative value iteration). Each costs about 1/|A| of a full sweep.
     pub evaluation_steps: usize,
     /// Exact evaluations of a stable greedy policy whose chain branches in at most
-    /// [`EXACT_BRANCHING`] states (policy iteration's evaluation step, O(|S| + K^3) each for K
+    /// 128 states (policy iteration's evaluation step, O(|S| + K^3) each for K
     /// branching states) allowed per solve; 0 turns them off. Either way convergence is
     /// declared only on a full sweep.
     pub exact_evaluations: usize,
@@ -95,7 +95,7 @@ impl Solution {
 
 /// Transitions from which a sweep runs on two threads: below it the data stays in the caches
 /// and a thread's start-up (tens of µs) costs more than half a sweep.
-pub const PARALLEL_NNZ: usize = 1 << 20;
+const PARALLEL_NNZ: usize = 1 << 20;
 
 /// Run `f(first, out, choice)` over the states, on two threads (each half of the states with
 /// its own slices of `out` and `choice`) when the task has at least [`PARALLEL_NNZ`]
@@ -124,7 +124,7 @@ fn split_states<T: Send, R: Send>(
 /// bound the optimal gain; `choice` receives the maximising pair of each state.
 ///
 /// The hot loop of the solver: one linear pass over the CSR arrays, O(nnz), on two threads
-/// from [`PARALLEL_NNZ`] transitions.
+/// from 2^20 transitions.
 pub fn sweep(m: &Mdp, tau: f64, u: &[f64], out: &mut [f64], choice: &mut [usize]) -> (f64, f64) {
     let n = m.n_states();
     assert!(u.len() == n && out.len() == n && choice.len() == n, "vectors must have one entry per state");
@@ -176,7 +176,7 @@ fn sweep_states(m: &Mdp, tau: f64, u: &[f64], first: usize, out: &mut [f64], cho
 /// chain ([`PolicyChain`]) instead of every |A|-th pair of the task's arrays: once those leave
 /// the caches the strided reads defeat the prefetcher; below this the copy costs more than it
 /// saves (Block Dude: 13% slower).
-pub const GATHER_NNZ: usize = 1 << 17;
+const GATHER_NNZ: usize = 1 << 17;
 
 /// One sweep of u' = r_pi + tau P_pi u + (1 - tau) u for a fixed policy whose state `s` has the
 /// reward and transitions `pair(s)`; split as [`sweep`] is.
@@ -233,7 +233,7 @@ impl PolicyChain {
 /// Most states whose greedy pair has more than one successor that [`policy_bias`] takes on: its
 /// dense system costs O(K^3), about 1.4 million operations at this bound (the grid world, 103
 /// states, all branching: about 50 µs).
-pub const EXACT_BRANCHING: usize = 128;
+const EXACT_BRANCHING: usize = 128;
 
 /// Where each state's path of single-successor pairs under a policy ends.
 struct Paths {
