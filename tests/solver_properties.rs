@@ -125,6 +125,33 @@ fn opts() -> SolveOptions {
     SolveOptions { epsilon: 1e-11, ..SolveOptions::default() }
 }
 
+/// The solve with exact evaluations has plain RVI's gain, its policy has that gain from every
+/// state, and both biases solve the optimality equation max_a Q(s, a) = h(s) (several solutions
+/// exist when optimal cycles are separate, so the two need not be equal).
+fn exact_evaluation_changes_nothing(m: &Mdp) -> Result<(), TestCaseError> {
+    let fast = solve(m, &opts()).unwrap();
+    let plain = solve(m, &SolveOptions { exact_evaluations: 0, ..opts() }).unwrap();
+    prop_assert!((fast.gain - plain.gain).abs() < 1e-9, "{} vs {}", fast.gain, plain.gain);
+    let exact = evaluate(m, &deterministic_weights(m, &fast.policy).unwrap()).unwrap();
+    prop_assert!(
+        exact.per_state.iter().all(|&g| (g - fast.gain).abs() < 1e-9),
+        "{:?} vs {}",
+        exact.per_state,
+        fast.gain
+    );
+    for sol in [&fast, &plain] {
+        for st in 0..m.n_states() {
+            let best = m.pairs(st).map(|p| sol.q[p]).fold(f64::NEG_INFINITY, f64::max);
+            prop_assert!(
+                (best - sol.bias[st]).abs() < 1e-7 * (1.0 + sol.span),
+                "state {st}: {best} vs {}",
+                sol.bias[st]
+            );
+        }
+    }
+    Ok(())
+}
+
 proptest! {
     // A fixed seed: the same 256 cases on every run (the suite must be deterministic).
     #![proptest_config(ProptestConfig {
@@ -135,34 +162,12 @@ proptest! {
 
     #[test]
     fn exact_evaluation_changes_nothing_but_the_bias_normalisation(seed in any::<u64>(), s in 1usize..40, a in 1usize..4) {
-        let m = deterministic_mdp(seed, s, a);
-        let fast = solve(&m, &opts()).unwrap();
-        let plain = solve(&m, &SolveOptions { exact_evaluations: 0, ..opts() }).unwrap();
-        prop_assert!((fast.gain - plain.gain).abs() < 1e-9, "{} vs {}", fast.gain, plain.gain);
-        let exact = evaluate(&m, &deterministic_weights(&m, &fast.policy).unwrap()).unwrap();
-        prop_assert!(exact.per_state.iter().all(|&g| (g - fast.gain).abs() < 1e-9), "{:?} vs {}", exact.per_state, fast.gain);
-        // Both biases solve the optimality equation max_a Q(s, a) = h(s) (several solutions exist
-        // when optimal cycles are separate, so the two need not be equal).
-        for sol in [&fast, &plain] {
-            for st in 0..m.n_states() {
-                let best = m.pairs(st).map(|p| sol.q[p]).fold(f64::NEG_INFINITY, f64::max);
-                prop_assert!((best - sol.bias[st]).abs() < 1e-7 * (1.0 + sol.span), "state {st}: {best} vs {}", sol.bias[st]);
-            }
-        }
+        exact_evaluation_changes_nothing(&deterministic_mdp(seed, s, a))?;
     }
 
     #[test]
     fn exact_evaluation_of_branching_chains_changes_nothing(seed in any::<u64>(), s in 1usize..40, a in 1usize..4) {
-        let m = mixed_mdp(seed, s, a);
-        let fast = solve(&m, &opts()).unwrap();
-        let plain = solve(&m, &SolveOptions { exact_evaluations: 0, ..opts() }).unwrap();
-        prop_assert!((fast.gain - plain.gain).abs() < 1e-9, "{} vs {}", fast.gain, plain.gain);
-        let exact = evaluate(&m, &deterministic_weights(&m, &fast.policy).unwrap()).unwrap();
-        prop_assert!(exact.per_state.iter().all(|&g| (g - fast.gain).abs() < 1e-9), "{:?} vs {}", exact.per_state, fast.gain);
-        for st in 0..m.n_states() {
-            let best = m.pairs(st).map(|p| fast.q[p]).fold(f64::NEG_INFINITY, f64::max);
-            prop_assert!((best - fast.bias[st]).abs() < 1e-7 * (1.0 + fast.span), "state {st}: {best} vs {}", fast.bias[st]);
-        }
+        exact_evaluation_changes_nothing(&mixed_mdp(seed, s, a))?;
     }
 
     #[test]
