@@ -125,12 +125,14 @@ fn opts() -> SolveOptions {
     SolveOptions { epsilon: 1e-11, ..SolveOptions::default() }
 }
 
-/// The solve with exact evaluations has plain RVI's gain, its policy has that gain from every
-/// state, and both biases solve the optimality equation max_a Q(s, a) = h(s) (several solutions
-/// exist when optimal cycles are separate, so the two need not be equal).
-fn exact_evaluation_changes_nothing(m: &Mdp) -> Result<(), TestCaseError> {
+/// The accelerated solve (exact evaluations, partial evaluations a few or up to convergence) has
+/// plain RVI's gain, its policy has that gain from every state, and both biases solve the
+/// optimality equation max_a Q(s, a) = h(s) (several solutions exist when optimal cycles are
+/// separate, so the two need not be equal).
+fn accelerations_change_nothing(m: &Mdp) -> Result<(), TestCaseError> {
     let fast = solve(m, &opts()).unwrap();
-    let plain = solve(m, &SolveOptions { exact_evaluations: 0, ..opts() }).unwrap();
+    let plain_rvi = SolveOptions { exact_evaluations: 0, evaluation_steps: 0, stable_evaluation_steps: 0, ..opts() };
+    let plain = solve(m, &plain_rvi).unwrap();
     prop_assert!((fast.gain - plain.gain).abs() < 1e-9, "{} vs {}", fast.gain, plain.gain);
     let exact = evaluate(m, &deterministic_weights(m, &fast.policy).unwrap()).unwrap();
     prop_assert!(
@@ -162,12 +164,12 @@ proptest! {
 
     #[test]
     fn exact_evaluation_changes_nothing_but_the_bias_normalisation(seed in any::<u64>(), s in 1usize..40, a in 1usize..4) {
-        exact_evaluation_changes_nothing(&deterministic_mdp(seed, s, a))?;
+        accelerations_change_nothing(&deterministic_mdp(seed, s, a))?;
     }
 
     #[test]
     fn exact_evaluation_of_branching_chains_changes_nothing(seed in any::<u64>(), s in 1usize..40, a in 1usize..4) {
-        exact_evaluation_changes_nothing(&mixed_mdp(seed, s, a))?;
+        accelerations_change_nothing(&mixed_mdp(seed, s, a))?;
     }
 
     #[test]

@@ -245,9 +245,13 @@ pub struct SolverArgs {
     /// Aperiodicity transform weight tau in (0, 1].
     #[arg(long, default_value_t = 0.9)]
     pub tau: f64,
-    /// Partial evaluations of the greedy policy after each full sweep (0: plain RVI).
+    /// Partial evaluations of the greedy policy after a full sweep that changed it (0: plain RVI).
     #[arg(long, default_value_t = SolveOptions::default().evaluation_steps)]
     pub evaluation_steps: usize,
+    /// At most this many partial evaluations after a full sweep that kept the greedy policy,
+    /// stopping once they converge or stop contracting (0: as after a change).
+    #[arg(long, default_value_t = SolveOptions::default().stable_evaluation_steps)]
+    pub stable_evaluation_steps: usize,
     /// Exact evaluations of a stable greedy policy whose chain branches in at most 128 states (0: none).
     #[arg(long, default_value_t = SolveOptions::default().exact_evaluations)]
     pub exact_evaluations: usize,
@@ -260,6 +264,7 @@ impl SolverArgs {
             tau: self.tau,
             epsilon: self.epsilon,
             evaluation_steps: self.evaluation_steps,
+            stable_evaluation_steps: self.stable_evaluation_steps,
             exact_evaluations: self.exact_evaluations,
             ..SolveOptions::default()
         }

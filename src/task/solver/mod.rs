@@ -32,9 +32,14 @@ pub struct SolveOptions {
     pub epsilon: f64,
     /// Give up after this many full sweeps.
     pub max_sweeps: usize,
-    /// Partial evaluation sweeps of the greedy policy after each full sweep (modified policy
-    /// iteration; 0 is plain relative value iteration). Each costs about 1/|A| of a full sweep.
+    /// Partial evaluation sweeps of the greedy policy after a full sweep that changed it
+    /// (modified policy iteration; 0 is plain relative value iteration). Each costs about 1/|A|
+    /// of a full sweep.
     pub evaluation_steps: usize,
+    /// At most this many partial evaluation sweeps after a full sweep whose greedy policy is the
+    /// previous one's: they stop early once the evaluation has converged (sp of a step's change
+    /// below `epsilon`) or stops contracting. 0 treats a stable policy like a changed one.
+    pub stable_evaluation_steps: usize,
     /// Exact evaluations of a stable greedy policy whose chain branches in at most
     /// 128 states (policy iteration's evaluation step, O(|S| + K^3) each for K
     /// branching states) allowed per solve; 0 turns them off. Either way convergence is
@@ -44,7 +49,14 @@ pub struct SolveOptions {
 
 impl Default for SolveOptions {
     fn default() -> Self {
-        SolveOptions { tau: 0.9, epsilon: 1e-10, max_sweeps: 1_000_000, evaluation_steps: 8, exact_evaluations: 64 }
+        SolveOptions {
+            tau: 0.9,
+            epsilon: 1e-10,
+            max_sweeps: 1_000_000,
+            evaluation_steps: 2,
+            stable_evaluation_steps: 64,
+            exact_evaluations: 64,
+        }
     }
 }
 
@@ -128,10 +140,7 @@ fn split_states<T: Send, R: Send>(
 pub fn sweep(m: &Mdp, tau: f64, u: &[f64], out: &mut [f64], choice: &mut [usize]) -> (f64, f64) {
     let n = m.n_states();
     assert!(u.len() == n && out.len() == n && choice.len() == n, "vectors must have one entry per state");
-    match split_states(m, out, choice, |first, out, choice| sweep_states(m, tau, u, first, out, choice)) {
-        (a, None) => a,
-        ((lo_a, hi_a), Some((lo_b, hi_b))) => (lo_a.min(lo_b), hi_a.max(hi_b)),
-    }
+    span_of(split_states(m, out, choice, |first, out, choice| sweep_states(m, tau, u, first, out, choice)))
 }
 
 /// [`sweep`] over the states `first..first + out.len()`; `u` is indexed by state.
@@ -179,23 +188,36 @@ fn sweep_states(m: &Mdp, tau: f64, u: &[f64], first: usize, out: &mut [f64], cho
 const GATHER_NNZ: usize = 1 << 17;
 
 /// One sweep of u' = r_pi + tau P_pi u + (1 - tau) u for a fixed policy whose state `s` has the
-/// reward and transitions `pair(s)`; split as [`sweep`] is.
+/// reward and transitions `pair(s)`; split as [`sweep`] is. Returns (min, max) of u' - u.
 fn evaluation_sweep<'a>(
     m: &Mdp,
     tau: f64,
     u: &[f64],
     out: &mut [f64],
     pair: impl Fn(usize) -> (f64, &'a [u32], &'a [f64]) + Sync,
-) {
+) -> (f64, f64) {
     // No per-state output besides `out`: an empty second slice.
-    split_states(m, out, &mut [(); 0], |first, out, _| {
+    let halves = split_states(m, out, &mut [(); 0], |first, out, _| {
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
         for (i, out) in out.iter_mut().enumerate() {
             let s = first + i;
             let (reward, next, prob) = pair(s);
             let acc: f64 = next.iter().zip(prob).map(|(&y, &q)| q * u[y as usize]).sum();
             *out = reward + tau * acc + (1.0 - tau) * u[s];
+            lo = lo.min(*out - u[s]);
+            hi = hi.max(*out - u[s]);
         }
+        (lo, hi)
     });
+    span_of(halves)
+}
+
+/// The (min, max) over both halves of a [`split_states`] run.
+fn span_of(halves: ((f64, f64), Option<(f64, f64)>)) -> (f64, f64) {
+    match halves {
+        (a, None) => a,
+        ((lo_a, hi_a), Some((lo_b, hi_b))) => (lo_a.min(lo_b), hi_a.max(hi_b)),
+    }
 }
 
 /// The chain of one policy, its pairs' transitions gathered contiguously (CSR by state).
@@ -451,7 +473,7 @@ pub fn solve(m: &Mdp, opts: &SolveOptions) -> Result<Solution, SolverError> {
     let reference = m.start();
     let mut choice = vec![0usize; n];
     let (mut sweeps, mut evaluation_sweeps) = (0, 0);
-    let mut evaluation_steps = opts.evaluation_steps;
+    let (mut evaluation_steps, mut stable_steps) = (opts.evaluation_steps, opts.stable_evaluation_steps);
     let (mut best_span, mut stalled) = (f64::INFINITY, 0);
     // Policy-iteration shortcut: once the greedy policy holds for two sweeps, evaluate it exactly
     // if its chain branches in few states and take its bias as the next iterate. If the policy is
@@ -468,7 +490,8 @@ pub fn solve(m: &Mdp, opts: &SolveOptions) -> Result<Solution, SolverError> {
         if sweeps >= opts.max_sweeps {
             return Err(SolverError::NotConverged { sweeps, span: hi - lo });
         }
-        if evaluations < opts.exact_evaluations && choice == previous && choice != evaluated {
+        let stable = choice == previous;
+        if evaluations < opts.exact_evaluations && stable && choice != evaluated {
             evaluated.clone_from(&choice);
             evaluations += 1;
             if let Some(h) = policy_bias(m, &choice) {
@@ -479,14 +502,14 @@ pub fn solve(m: &Mdp, opts: &SolveOptions) -> Result<Solution, SolverError> {
                 continue;
             }
         }
-        if evaluations < opts.exact_evaluations {
-            previous.clone_from(&choice);
-        }
-        // Modified policy iteration: cheap partial evaluations of the current greedy policy.
-        // Only the full sweeps above decide convergence, so the answer is as exact as plain RVI.
-        // Plain RVI never increases sp(Lu - u); if the accelerated scheme stops decreasing it for
-        // STALL_LIMIT full sweeps (possible when a greedy policy is multichain), fall back to
-        // plain RVI for good.
+        previous.clone_from(&choice);
+        // Modified policy iteration: cheap partial evaluations of the current greedy policy, a
+        // few while it still changes, up to convergence once it holds (a changing policy's
+        // evaluation is mostly wasted; a stable one is likely optimal, and then the next full
+        // sweep meets the stopping rule). Only the full sweeps above decide convergence, so the
+        // answer is as exact as plain RVI. Plain RVI never increases sp(Lu - u); if the
+        // accelerated scheme stops decreasing it for STALL_LIMIT full sweeps (possible when a
+        // greedy policy is multichain), fall back to plain RVI for good.
         if hi - lo < best_span * (1.0 - 1e-9) {
             best_span = hi - lo;
             stalled = 0;
@@ -494,23 +517,31 @@ pub fn solve(m: &Mdp, opts: &SolveOptions) -> Result<Solution, SolverError> {
             stalled += 1;
             if stalled >= STALL_LIMIT {
                 evaluation_steps = 0;
+                stable_steps = 0;
             }
         }
-        let gather = evaluation_steps > 0 && m.n_transitions() >= GATHER_NNZ;
+        let steps = if stable && stable_steps > 0 { stable_steps } else { evaluation_steps };
+        let gather = steps > 0 && m.n_transitions() >= GATHER_NNZ;
         if gather {
             chain.gather(m, &choice);
         }
-        for _ in 0..evaluation_steps {
-            if gather {
-                evaluation_sweep(m, opts.tau, &u, &mut next, |s| chain.pair(s));
+        let mut last = f64::INFINITY;
+        for _ in 0..steps {
+            let (lo, hi) = if gather {
+                evaluation_sweep(m, opts.tau, &u, &mut next, |s| chain.pair(s))
             } else {
                 evaluation_sweep(m, opts.tau, &u, &mut next, |s| {
                     let p = choice[s];
                     (m.pair_reward[p], m.successors(p), m.probs(p))
-                });
-            }
+                })
+            };
             evaluation_sweeps += 1;
             normalise(&mut u, &next, reference);
+            // Converged, or no longer contracting (a multichain policy's span does not vanish).
+            if stable && (hi - lo < opts.epsilon || hi - lo > last * (1.0 - 1e-3)) {
+                break;
+            }
+            last = hi - lo;
         }
     };
     let min = u.iter().copied().fold(f64::INFINITY, f64::min);
