@@ -110,26 +110,29 @@ impl Solution {
 const PARALLEL_NNZ: usize = 1 << 20;
 
 /// Run `f(first, out, choice)` over the states, on two threads (each half of the states with
-/// its own slices of `out` and `choice`) when the task has at least [`PARALLEL_NNZ`]
-/// transitions. Every state's result is computed alone, so the answer is the same either way.
-fn split_states<T: Send, R: Send>(
+/// its own slices of `out` and `choice`, which is empty or has one entry per state) when the
+/// task has at least [`PARALLEL_NNZ`] transitions, and return the (min, max) of u' - u over
+/// all states that `f` returns for its own. Every state's result is computed alone, so the
+/// answer is the same either way.
+fn split_states<T: Send>(
     m: &Mdp,
     out: &mut [f64],
     choice: &mut [T],
-    f: impl Fn(usize, &mut [f64], &mut [T]) -> R + Sync,
-) -> (R, Option<R>) {
+    f: impl Fn(usize, &mut [f64], &mut [T]) -> (f64, f64) + Sync,
+) -> (f64, f64) {
     if m.n_transitions() < PARALLEL_NNZ {
-        return (f(0, out, choice), None);
+        return f(0, out, choice);
     }
     let mid = out.len() / 2;
     let (out_a, out_b) = out.split_at_mut(mid);
     let (choice_a, choice_b) = choice.split_at_mut(mid.min(choice.len()));
-    std::thread::scope(|scope| {
+    let ((lo_a, hi_a), (lo_b, hi_b)) = std::thread::scope(|scope| {
         let f = &f;
         let b = scope.spawn(move || f(mid, out_b, choice_b));
         let a = f(0, out_a, choice_a);
-        (a, Some(b.join().unwrap_or_else(|e| std::panic::resume_unwind(e))))
-    })
+        (a, b.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+    });
+    (lo_a.min(lo_b), hi_a.max(hi_b))
 }
 
 /// One sweep of u' = max_a [ r + tau P u ] + (1 - tau) u. Returns (min, max) of u' - u, which
@@ -140,7 +143,7 @@ fn split_states<T: Send, R: Send>(
 pub fn sweep(m: &Mdp, tau: f64, u: &[f64], out: &mut [f64], choice: &mut [usize]) -> (f64, f64) {
     let n = m.n_states();
     assert!(u.len() == n && out.len() == n && choice.len() == n, "vectors must have one entry per state");
-    span_of(split_states(m, out, choice, |first, out, choice| sweep_states(m, tau, u, first, out, choice)))
+    split_states(m, out, choice, |first, out, choice| sweep_states(m, tau, u, first, out, choice))
 }
 
 /// [`sweep`] over the states `first..first + out.len()`; `u` is indexed by state.
@@ -197,27 +200,19 @@ fn evaluation_sweep<'a>(
     pair: impl Fn(usize) -> (f64, &'a [u32], &'a [f64]) + Sync,
 ) -> (f64, f64) {
     // No per-state output besides `out`: an empty second slice.
-    let halves = split_states(m, out, &mut [(); 0], |first, out, _| {
+    split_states(m, out, &mut [(); 0], |first, out, _| {
         let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
         for (i, out) in out.iter_mut().enumerate() {
             let s = first + i;
             let (reward, next, prob) = pair(s);
             let acc: f64 = next.iter().zip(prob).map(|(&y, &q)| q * u[y as usize]).sum();
             *out = reward + tau * acc + (1.0 - tau) * u[s];
-            lo = lo.min(*out - u[s]);
-            hi = hi.max(*out - u[s]);
+            let d = *out - u[s];
+            lo = lo.min(d);
+            hi = hi.max(d);
         }
         (lo, hi)
-    });
-    span_of(halves)
-}
-
-/// The (min, max) over both halves of a [`split_states`] run.
-fn span_of(halves: ((f64, f64), Option<(f64, f64)>)) -> (f64, f64) {
-    match halves {
-        (a, None) => a,
-        ((lo_a, hi_a), Some((lo_b, hi_b))) => (lo_a.min(lo_b), hi_a.max(hi_b)),
-    }
+    })
 }
 
 /// The chain of one policy, its pairs' transitions gathered contiguously (CSR by state).
